@@ -1,0 +1,1 @@
+"""Agent side: the pure control law and the agent process."""

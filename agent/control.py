@@ -1,0 +1,284 @@
+"""The LICM control law with SRM-APF, as pure numpy functions (no I/O, no transport).
+
+Every function works on a *batch* of ``B`` agents so that the in-process engine calls it once for
+all ``N`` agents while an agent process calls it with ``B = 1``.  Interactions are edge lists:
+an ``owner`` array says which agent of the batch each row belongs to, and per-agent sums are
+taken with :func:`scatter_sum`, which adds rows strictly in their order.  Both callers order rows
+by (owner, other id), so an agent process and the engine add the same numbers in the same order
+and produce bit-identical commands.
+
+Units: positions in metres (the paper's unit-less plane), commands in metres per tick of
+length ``dt``; forces are commands before saturation.
+
+Equations (paper numbering): attraction (5), repulsion (7) summed over sources (14), the stress
+response (9), the consensus formation term (12), the leader's command (13, 15) and the
+follower's command (16).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FloatArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class LawParams:
+    """Gains and limits of the control law, validated once.
+
+    Attributes mirror :class:`licm_swarm.config.GainsConfig` / ``SrmConfig``; see there.
+    """
+
+    epsilon: float
+    gamma: float
+    kappa: float
+    mu: float
+    k_r: float
+    rho_m: float
+    rho_a: float
+    v_max: float
+    srm_enabled: bool = True
+    srm_magnitude: float = 0.5
+    srm_force_ratio: float = 0.1
+    srm_min_goal_force: float = 1e-3
+    srm_window: int = 3
+    srm_hold: int = 15
+
+    def __post_init__(self) -> None:
+        for name in ("epsilon", "gamma", "rho_m", "rho_a", "v_max"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("kappa", "mu", "k_r", "srm_min_goal_force"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.srm_magnitude < 1:
+            raise ValueError(f"srm_magnitude must be in (0, 1), got {self.srm_magnitude}")
+        if self.srm_window < 1 or self.srm_hold < 1:
+            raise ValueError("srm_window and srm_hold must be >= 1")
+
+    @classmethod
+    def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here
+        g, s = scenario.gains, scenario.srm
+        return cls(
+            epsilon=g.epsilon,
+            gamma=g.gamma,
+            kappa=g.kappa_value,
+            mu=g.mu,
+            k_r=g.k_r,
+            rho_m=g.rho_m,
+            rho_a=g.rho_a,
+            v_max=scenario.limits.v_max,
+            srm_enabled=s.enabled,
+            srm_magnitude=s.magnitude,
+            srm_force_ratio=s.force_ratio,
+            srm_min_goal_force=s.min_goal_force,
+            srm_window=s.window,
+            srm_hold=s.hold,
+        )
+
+
+def scatter_sum(n: int, owner: np.ndarray, rows: FloatArray) -> FloatArray:
+    """Sum ``rows`` (E, 2) into ``n`` agents by ``owner`` (E,), adding strictly in row order.
+
+    ``np.bincount`` accumulates sequentially, so the result for one agent depends only on the
+    order of its own rows - the property that makes batch and single-agent calls identical.
+    """
+    if len(owner) == 0:
+        return np.zeros((n, 2))
+    return np.stack(
+        [np.bincount(owner, weights=rows[:, 0], minlength=n), np.bincount(owner, weights=rows[:, 1], minlength=n)],
+        axis=1,
+    )
+
+
+def norm2(v: FloatArray) -> FloatArray:
+    """Euclidean norm of each row of ``v`` (..., 2), as ``sqrt(x*x + y*y)`` (no hypot: exact IEEE ops)."""
+    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
+
+
+def attraction(q: FloatArray, target: FloatArray, gamma: float) -> FloatArray:
+    """Attractive APF force toward the target, eq. (5): ``gamma * (q_t - q)``.
+
+    Parameters
+    ----------
+    q : (B, 2) positions. target : (2,) target position. gamma : gain (1/tick).
+
+    Returns
+    -------
+    (B, 2) force, magnitude ``gamma * rho_t``.
+    """
+    return gamma * (np.asarray(target, dtype=float)[None, :] - q)
+
+
+def consensus(n: int, owner: np.ndarray, q_self: FloatArray, q_other: FloatArray, offset_diff: FloatArray) -> FloatArray:
+    """Consensus formation term, eq. (12): ``c_i = sum_j a_ij ((q_j - q_i) - (d_j - d_i))``.
+
+    Parameters
+    ----------
+    n : batch size B. owner : (E,) batch index of agent i of each edge.
+    q_self : (E, 2) q_i per edge. q_other : (E, 2) received q_j per edge.
+    offset_diff : (E, 2) ``d_j - d_i`` per edge.
+
+    Returns
+    -------
+    (B, 2); zero for an agent whose neighbours all sit at their desired offsets.
+    """
+    return scatter_sum(n, owner, (q_other - q_self) - offset_diff)
+
+
+def repulsion(n: int, owner: np.ndarray, q_self: FloatArray, q_source: FloatArray, action_range: float, k_r: float) -> FloatArray:
+    """Repulsive APF force summed over sources, eq. (7) and (14).
+
+    ``k_r (1/rho - 1/rho_m) (1/rho^2) grad(rho)`` for each source within ``action_range``
+    (``rho <= rho_m``), zero beyond it; ``grad(rho)`` is the unit vector from the source to the agent.
+
+    Parameters
+    ----------
+    n : batch size B. owner : (E,) batch index of the agent each source acts on.
+    q_self : (E, 2) agent position per row. q_source : (E, 2) obstacle / other agent position.
+    action_range : rho_m (obstacles) or rho_a (agents). k_r : gain.
+
+    Returns
+    -------
+    (B, 2) force pointing away from the sources.
+    """
+    away = q_self - q_source
+    rho = norm2(away)
+    active = (rho <= action_range) & (rho > 0.0)
+    rho_safe = np.where(active, rho, 1.0)
+    magnitude = np.where(active, k_r * (1.0 / rho_safe - 1.0 / action_range) / (rho_safe * rho_safe), 0.0)
+    return scatter_sum(n, owner, away * (magnitude / rho_safe)[:, None])
+
+
+@dataclass(frozen=True)
+class SrmState:
+    """Per-agent memory of the stress response mechanism (all arrays of length B).
+
+    stuck: consecutive ticks the local-minimum condition has held.
+    hold: ticks of Gamma left (> 0 means SRM active).
+    direction: (B, 2) unit direction of Gamma chosen when it triggered.
+    """
+
+    stuck: np.ndarray
+    hold: np.ndarray
+    direction: FloatArray
+
+    @classmethod
+    def initial(cls, n: int) -> SrmState:
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)))
+
+    def take(self, index: np.ndarray) -> SrmState:
+        return SrmState(self.stuck[index], self.hold[index], self.direction[index])
+
+
+def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) -> np.ndarray:
+    """The LMP condition of eq. (9): the resultant nearly cancels while far from the goal.
+
+    True where repulsion acts, the goal force exceeds ``srm_min_goal_force`` (not at the goal)
+    and ``|goal + repulsive| < srm_force_ratio * |goal|``.
+    """
+    goal_norm = norm2(goal)
+    return (
+        (norm2(repulsive) > 0.0)
+        & (goal_norm > params.srm_min_goal_force)
+        & (norm2(goal + repulsive) < params.srm_force_ratio * goal_norm)
+    )
+
+
+def stress_response(
+    goal: FloatArray, repulsive: FloatArray, state: SrmState, params: LawParams
+) -> tuple[FloatArray, SrmState, np.ndarray]:
+    """SRM, eq. (9): Gamma while a local minimum persists, with hysteresis.
+
+    The condition must hold ``srm_window`` ticks in a row to trigger; Gamma then stays on for
+    ``srm_hold`` ticks in a fixed direction - the goal force turned +90 degrees, which breaks
+    the symmetry of a collinear attraction/repulsion pair.
+
+    Returns
+    -------
+    gamma : (B, 2) the Gamma term (zero where inactive).
+    state : the updated :class:`SrmState`.
+    triggered : (B,) True where SRM switched on at this tick (counted as a trigger).
+    """
+    n = len(goal)
+    if not params.srm_enabled:
+        return np.zeros((n, 2)), state, np.zeros(n, dtype=bool)
+    stuck = np.where(local_minimum(goal, repulsive, params), state.stuck + 1, 0)
+    hold = np.maximum(state.hold - 1, 0)
+    triggered = (stuck >= params.srm_window) & (hold == 0)
+    goal_norm = norm2(goal)
+    perpendicular = np.stack([-goal[:, 1], goal[:, 0]], axis=1) / np.where(goal_norm > 0, goal_norm, 1.0)[:, None]
+    direction = np.where(triggered[:, None], perpendicular, state.direction)
+    hold = np.where(triggered, params.srm_hold, hold)
+    stuck = np.where(triggered, 0, stuck)
+    active = hold > 0
+    gamma = np.where(active[:, None], params.srm_magnitude * direction, 0.0)
+    return gamma, SrmState(stuck, hold, direction), triggered
+
+
+def saturate(u: FloatArray, v_max: float) -> FloatArray:
+    """Scale each row of ``u`` (B, 2) down to speed ``v_max`` if faster; NaN/inf become zero."""
+    u = np.where(np.isfinite(u), u, 0.0)
+    speed = norm2(u)
+    scale = np.where(speed > v_max, v_max / np.where(speed > 0, speed, 1.0), 1.0)
+    return u * scale[:, None]
+
+
+@dataclass(frozen=True)
+class ControlInputs:
+    """What a batch of B agents knows at one tick (received information only).
+
+    q : (B, 2) own positions (localisation).  is_leader : (B,) bool.  target : (2,).
+    nbr_owner, nbr_q, nbr_offset_diff : consensus neighbours, rows ordered by (owner, id):
+        (E,) batch index, (E, 2) received q_j, (E, 2) d_j - d_i.
+    agent_owner, agent_q : (P,), (P, 2) received poses of other agents (collision avoidance).
+    obs_owner, obs_q : (M,), (M, 2) sensed obstacles.
+    """
+
+    q: FloatArray
+    is_leader: np.ndarray
+    target: FloatArray
+    nbr_owner: np.ndarray
+    nbr_q: FloatArray
+    nbr_offset_diff: FloatArray
+    agent_owner: np.ndarray
+    agent_q: FloatArray
+    obs_owner: np.ndarray
+    obs_q: FloatArray
+
+
+@dataclass(frozen=True)
+class ControlOutputs:
+    """u : (B, 2) saturated commands.  srm : new state.  triggered / srm_active : (B,) bool.
+    goal, repulsive : (B, 2) the two force terms (for logging)."""
+
+    u: FloatArray
+    srm: SrmState
+    triggered: np.ndarray
+    srm_active: np.ndarray
+    goal: FloatArray
+    repulsive: FloatArray
+
+
+def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> ControlOutputs:
+    """LICM commands for a batch of agents: eq. (15) for the leader, eq. (16) for followers.
+
+    leader:   ``u_N = gamma (q_t - q_N) + kappa c_N + mu f_N + Gamma``
+    follower: ``u_i = epsilon c_i + mu f_i + Gamma``
+    with ``f`` the repulsion from obstacles (range ``rho_m``) and other agents (range ``rho_a``),
+    then saturated to ``v_max``.
+    """
+    q = inputs.q
+    n = len(q)
+    c = consensus(n, inputs.nbr_owner, q[inputs.nbr_owner], inputs.nbr_q, inputs.nbr_offset_diff)
+    f = repulsion(n, inputs.obs_owner, q[inputs.obs_owner], inputs.obs_q, params.rho_m, params.k_r) + repulsion(
+        n, inputs.agent_owner, q[inputs.agent_owner], inputs.agent_q, params.rho_a, params.k_r
+    )
+    leader = inputs.is_leader[:, None]
+    goal = np.where(leader, attraction(q, inputs.target, params.gamma) + params.kappa * c, params.epsilon * c)
+    repulsive = params.mu * f
+    gamma, srm, triggered = stress_response(goal, repulsive, state, params)
+    u = saturate(goal + repulsive + gamma, params.v_max)
+    return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive)

@@ -1,0 +1,301 @@
+"""Scenario configuration: one frozen pydantic model per section, loaded from TOML plus overrides.
+
+Agent ids are 1-based everywhere a user sees them (the paper's numbering: agent ``N`` is the
+leader); arrays inside the code are 0-based.  ``load`` merges a TOML file (or a built-in shape)
+with ``--set key.path=value`` overrides and validates the result once; every later consumer gets
+a frozen :class:`Scenario` it can trust.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration problem, worded as one line for the user."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Point = tuple[Finite, Finite]
+
+
+class AgentsConfig(_Section):
+    """The agents: initial poses, the interaction graph and the desired formation."""
+
+    initial: list[tuple[Finite, Finite, Finite]] = Field(
+        description="Initial pose of each agent as [x, y, theta] (paper's q_ini rows; theta in rad).",
+        min_length=1,
+        max_length=100_000,
+    )
+    adjacency: list[list[int]] | None = Field(
+        default=None,
+        description="N x N adjacency matrix a_ij in {0, 1} (paper's A). Give this or `edges`.",
+    )
+    edges: list[tuple[int, int]] | None = Field(
+        default=None,
+        description="Undirected edges as 1-based agent id pairs; an alternative to `adjacency` for large N.",
+    )
+    offsets: tuple[list[Finite], list[Finite]] = Field(
+        description="Desired offsets from the leader, paper's 2 x N d~ (row 1: x, row 2: y).",
+    )
+    leader: int | None = Field(
+        default=None, ge=1, description="1-based id of the leader; default N (the paper's choice)."
+    )
+
+    @model_validator(mode="after")
+    def _check_shapes(self) -> AgentsConfig:
+        n = len(self.initial)
+        if (self.adjacency is None) == (self.edges is None):
+            raise ValueError("give exactly one of `adjacency` (N x N matrix) or `edges` (id pairs)")
+        if self.adjacency is not None:
+            if len(self.adjacency) != n or any(len(row) != n for row in self.adjacency):
+                raise ValueError(f"adjacency must be a square {n} x {n} matrix (one row per agent)")
+            for i, row in enumerate(self.adjacency):
+                for j, a in enumerate(row):
+                    if a not in (0, 1):
+                        raise ValueError(f"adjacency[{i}][{j}] = {a}: entries must be 0 or 1")
+                    if i == j and a:
+                        raise ValueError(f"adjacency[{i}][{i}] = 1: an agent is not its own neighbour")
+        if self.edges is not None:
+            for a, b in self.edges:
+                if not (1 <= a <= n and 1 <= b <= n) or a == b:
+                    raise ValueError(f"edge ({a}, {b}) must join two different ids in 1..{n}")
+        if len(self.offsets[0]) != n or len(self.offsets[1]) != n:
+            raise ValueError(
+                f"offsets must be 2 x {n} (row x, row y; one column per agent), "
+                f"got 2 x ({len(self.offsets[0])}, {len(self.offsets[1])})"
+            )
+        leader = self.leader if self.leader is not None else n
+        if leader > n:
+            raise ValueError(f"leader {leader} is not an agent id in 1..{n}")
+        if self.offsets[0][leader - 1] != 0 or self.offsets[1][leader - 1] != 0:
+            raise ValueError(f"the leader's offset (column {leader}) must be (0, 0)")
+        return self
+
+    @property
+    def n(self) -> int:
+        return len(self.initial)
+
+    @property
+    def leader_id(self) -> int:
+        """1-based id of the leader."""
+        return self.leader if self.leader is not None else self.n
+
+    def edge_list(self) -> list[tuple[int, int]]:
+        """Undirected edges as sorted 0-based pairs (i < j), no duplicates."""
+        pairs: set[tuple[int, int]] = set()
+        if self.adjacency is not None:
+            for i, row in enumerate(self.adjacency):
+                for j, a in enumerate(row):
+                    if a or self.adjacency[j][i]:
+                        pairs.add((min(i, j), max(i, j)))
+        else:
+            for a, b in self.edges or []:
+                pairs.add((min(a, b) - 1, max(a, b) - 1))
+        return sorted(pairs)
+
+
+class EnvironmentConfig(_Section):
+    """The world the agents move in."""
+
+    obstacles: list[Point] = Field(default_factory=list, description="Point obstacles [x, y].")
+    target: Point = Field(description="The leader's target q_t.")
+
+
+class GainsConfig(_Section):
+    """Control gains (the paper gives none; defaults are the design brief's measured set)."""
+
+    epsilon: float = Field(0.2, gt=0, le=10, description="Follower consensus gain (eq. 12, 16).")
+    gamma: float = Field(0.1, gt=0, le=10, description="Leader attraction gain toward the target (eq. 5, 13).")
+    kappa: float | None = Field(
+        None, ge=0, le=10, description="Leader coupling to its neighbours (eq. 13); default epsilon."
+    )
+    mu: float = Field(0.02, ge=0, le=10, description="Weight of the repulsive force (eq. 15, 16).")
+    k_r: float = Field(1.0, ge=0, le=100, description="Repulsion gain (eq. 7).")
+    rho_m: float = Field(1.0, gt=0, le=100, description="Obstacle action distance (eq. 7).")
+    rho_a: float = Field(0.6, gt=0, le=100, description="Action distance of another agent's repulsion.")
+
+    @property
+    def kappa_value(self) -> float:
+        return self.epsilon if self.kappa is None else self.kappa
+
+
+class SrmConfig(_Section):
+    """Stress response mechanism (eq. 9): detection of a local minimum and the kick Gamma."""
+
+    enabled: bool = Field(True, description="Add Gamma when a local minimum is detected.")
+    magnitude: float = Field(0.5, gt=0, lt=1, description="|Gamma|, in (0, 1) as the paper asks.")
+    force_ratio: float = Field(
+        0.1, gt=0, lt=1, description="LMP when |resultant| < force_ratio * |goal force| under repulsion."
+    )
+    min_goal_force: float = Field(
+        1e-3, ge=0, description="Below this goal force an agent is at its goal, not in a minimum."
+    )
+    window: int = Field(3, ge=1, le=1000, description="Ticks the LMP condition must hold to trigger.")
+    hold: int = Field(15, ge=1, le=10_000, description="Ticks Gamma stays on after a trigger (hysteresis).")
+
+
+class LimitsConfig(_Section):
+    """Physical limits and sensing."""
+
+    v_max: float = Field(0.1, gt=0, le=1e3, description="Speed limit (distance per unit time).")
+    dt: float = Field(1.0, gt=0, le=10, description="Time step of q[k+1] = q[k] + dt u[k] (paper: 1).")
+    agent_radius: float = Field(0.1, ge=0, le=10, description="Body radius for collision accounting.")
+    obstacle_radius: float = Field(0.0, ge=0, le=10, description="Obstacle radius for collision accounting.")
+    rho_com: float = Field(10.0, gt=0, le=1e6, description="Radio range: broadcasts reach agents within it (eq. 3).")
+    sensing_range: float = Field(3.0, gt=0, le=1e6, description="Obstacles within it are reported to an agent.")
+
+
+class StopConfig(_Section):
+    """When a run ends."""
+
+    k_max: int = Field(800, ge=1, le=10_000_000, description="Maximum number of ticks (paper: 800).")
+    arrival_tolerance: float = Field(0.1, gt=0, description="Leader within this distance of the target: arrived.")
+    formation_tolerance: float = Field(
+        0.05, gt=0, description="Stop once arrived and the formation error is below this."
+    )
+
+
+class ChannelConfig(_Section):
+    """The emulated radio between agents (world side)."""
+
+    loss: float = Field(0.0, ge=0, le=1, description="Bernoulli loss probability per delivered message.")
+    delay: int = Field(0, ge=0, le=10_000, description="Fixed delay in ticks (lockstep).")
+    jitter: int = Field(0, ge=0, le=10_000, description="Extra uniform delay of 0..jitter ticks.")
+    stale_after: int = Field(
+        5, ge=1, le=1_000_000, description="An agent drops a neighbour whose latest pose is older than this (ticks)."
+    )
+
+
+class ClockConfig(_Section):
+    """How the world advances time."""
+
+    mode: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep barrier or fixed-rate realtime.")
+    rate_hz: float = Field(20.0, gt=0, le=10_000, description="Tick rate of the realtime clock.")
+    deadline_ms: float = Field(2000.0, gt=0, le=600_000, description="Lockstep: wait this long for a late agent.")
+
+
+class ZenohConfig(_Section):
+    """How processes reach each other."""
+
+    mode: Literal["peer", "client"] = Field("peer", description="Session mode of world and agents.")
+    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to, e.g. tcp/127.0.0.1:7447.")
+    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
+    multicast_scouting: bool = Field(False, description="Zenoh multicast scouting (off: loopback only).")
+
+
+class Scenario(_Section):
+    """A whole run: what the world, the agents and the supervisor share."""
+
+    name: str = Field("scenario", min_length=1, max_length=100, description="Label of the run.")
+    seed: int = Field(0, ge=0, description="Seed of every random draw (channel, generated starts).")
+    agents: AgentsConfig
+    environment: EnvironmentConfig
+    gains: GainsConfig = GainsConfig()
+    srm: SrmConfig = SrmConfig()
+    limits: LimitsConfig = LimitsConfig()
+    stop: StopConfig = StopConfig()
+    channel: ChannelConfig = ChannelConfig()
+    clock: ClockConfig = ClockConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+
+    @property
+    def n(self) -> int:
+        return self.agents.n
+
+
+# ----------------------------------------------------------------------------------------------
+# loading
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    return f"{loc}: {msg}{more}" if loc else f"{msg}{more}"
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``key.path=value``; the value is read as TOML (numbers, booleans, arrays) or a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key.path=value")
+    key, raw = text.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"--set {text!r}: empty key")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return path, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Return a copy of ``data`` with every ``key.path=value`` override set."""
+    merged = json.loads(json.dumps(data))
+    for text in overrides:
+        path, value = parse_override(text)
+        node = merged
+        for part in path[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {text!r}: {part} is not a section")
+            node = child
+        node[path[-1]] = value
+    return merged
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file, turning every failure into a one-line :class:`ConfigError`."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read: {exc}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+
+
+def validate(data: dict[str, Any], source: str = "config") -> Scenario:
+    """Validate a raw mapping into a :class:`Scenario`, or raise a one-line :class:`ConfigError`."""
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{source}: {_format_validation_error(err)}") from None
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The resolved scenario as plain JSON-able data (what run directories store)."""
+    return scenario.model_dump(mode="json")
+
+
+def load_json(path: Path) -> Scenario:
+    """Load a resolved scenario written by :func:`scenario_to_dict` (e.g. a run's scenario.json)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read JSON: {exc}") from None
+    return validate(data, str(path))
+

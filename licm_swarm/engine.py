@@ -1,0 +1,230 @@
+"""The in-process engine: all agents in one process, vectorised, with the ideal channel.
+
+It calls the very control-law function that agent processes call one at a time
+(:func:`licm_swarm.agent.control.licm_commands`), with the information an agent would have
+under the ideal channel of the emulator: at tick ``k`` every live agent within ``rho_com`` has
+delivered its tick-``k`` pose, and the world reports the obstacles within ``sensing_range``.
+Rows are ordered by (agent, other id) as in an agent process, so the lockstep emulator and this
+engine produce the same trajectory.  Neighbour and obstacle queries use k-d trees (O(N log N)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
+from licm_swarm.config import Scenario
+from licm_swarm.world import physics
+
+# k-d tree queries use a slightly larger radius; the exact test is the control law's own.
+_QUERY_SLACK = 1.0 + 1e-9
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Static, array form of a scenario's formation and environment (0-based indices)."""
+
+    n: int
+    leader: int
+    offsets: np.ndarray  # (N, 2) desired offsets d_i from the leader
+    edge_i: np.ndarray  # (E,) directed edges, both directions, sorted by (i, j)
+    edge_j: np.ndarray
+    neighbours: tuple[tuple[int, ...], ...]  # per agent, sorted ids j with a_ij = 1
+    target: np.ndarray  # (2,)
+    obstacles: np.ndarray  # (M, 2)
+    initial: np.ndarray  # (N, 2)
+    initial_heading: np.ndarray  # (N,)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> Formation:
+        a = scenario.agents
+        pairs = a.edge_list()
+        directed = sorted(set(pairs) | {(j, i) for i, j in pairs})
+        edge_i = np.array([p[0] for p in directed], dtype=np.int64)
+        edge_j = np.array([p[1] for p in directed], dtype=np.int64)
+        neighbours: list[list[int]] = [[] for _ in range(a.n)]
+        for i, j in directed:
+            neighbours[i].append(j)
+        return cls(
+            n=a.n,
+            leader=a.leader_id - 1,
+            offsets=np.array(a.offsets, dtype=float).T.copy(),
+            edge_i=edge_i,
+            edge_j=edge_j,
+            neighbours=tuple(tuple(nb) for nb in neighbours),
+            target=np.array(scenario.environment.target, dtype=float),
+            obstacles=np.array(scenario.environment.obstacles, dtype=float).reshape(-1, 2),
+            initial=np.array([p[:2] for p in a.initial], dtype=float),
+            initial_heading=np.array([p[2] for p in a.initial], dtype=float),
+        )
+
+
+def _sorted_pairs(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    order = np.lexsort((j, i))
+    return i[order], j[order]
+
+
+def ideal_inputs(
+    form: Formation,
+    q: np.ndarray,
+    alive: np.ndarray,
+    leader: int,
+    rho_com: float,
+    sensing_range: float,
+    params: LawParams,
+    obstacle_tree: cKDTree | None,
+) -> ControlInputs:
+    """Control inputs of all N agents at one tick under the ideal channel."""
+    n = form.n
+    # consensus: graph edges whose ends are both alive and within radio range
+    ei, ej = form.edge_i, form.edge_j
+    keep = alive[ei] & alive[ej] & physics.within_range(q[ei], q[ej], rho_com)
+    ei, ej = ei[keep], ej[keep]
+    # collision avoidance: every other live agent within rho_a (and within radio range)
+    if n > 1:
+        pairs = cKDTree(q).query_pairs(min(params.rho_a, rho_com) * _QUERY_SLACK, output_type="ndarray")
+    else:
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    ai = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
+    aj = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
+    keep = alive[ai] & alive[aj] & physics.within_range(q[ai], q[aj], rho_com)
+    ai, aj = _sorted_pairs(ai[keep], aj[keep])
+    # sensed obstacles within the repulsion's reach
+    if obstacle_tree is not None:
+        radius = min(params.rho_m, sensing_range) * _QUERY_SLACK
+        m = cKDTree(q).sparse_distance_matrix(obstacle_tree, radius, output_type="ndarray")
+        oi, oj = _sorted_pairs(m["i"].astype(np.int64), m["j"].astype(np.int64))
+        keep = alive[oi] & physics.within_range(q[oi], form.obstacles[oj], sensing_range)
+        oi, oj = oi[keep], oj[keep]
+    else:
+        oi = oj = np.zeros(0, dtype=np.int64)
+    is_leader = np.zeros(n, dtype=bool)
+    is_leader[leader] = True
+    return ControlInputs(
+        q=q,
+        is_leader=is_leader,
+        target=form.target,
+        nbr_owner=ei,
+        nbr_q=q[ej],
+        nbr_offset_diff=form.offsets[ej] - form.offsets[ei],
+        agent_owner=ai,
+        agent_q=q[aj],
+        obs_owner=oi,
+        obs_q=form.obstacles[oj],
+    )
+
+
+@dataclass
+class TickRecord:
+    """What one tick produced: poses at tick k and the commands applied from k to k+1."""
+
+    tick: int
+    q: np.ndarray
+    u: np.ndarray
+    heading: np.ndarray
+    alive: np.ndarray
+    srm_active: np.ndarray
+    triggered: np.ndarray
+    leader: int
+
+
+def update_heading(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Direction of motion where the agent moves, else the previous heading."""
+    moving = (np.abs(u[:, 0]) + np.abs(u[:, 1])) > 1e-12
+    return np.where(moving, np.arctan2(u[:, 1], u[:, 0]), heading)
+
+
+@dataclass
+class EngineResult:
+    ticks: int
+    reason: str  # "arrived" | "k_max" | "interrupted"
+    q: np.ndarray  # final positions
+
+
+class Engine:
+    """Runs a scenario in one process; ``step`` advances all agents one tick."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.form = Formation.from_scenario(scenario)
+        self.params = LawParams.from_scenario(scenario)
+        self.obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
+        self.q = self.form.initial.copy()
+        self.heading = self.form.initial_heading.copy()
+        self.alive = np.ones(self.form.n, dtype=bool)
+        self.srm = SrmState.initial(self.form.n)
+        self.tick = 0
+
+    def step(self) -> TickRecord:
+        lim = self.scenario.limits
+        inputs = ideal_inputs(
+            self.form, self.q, self.alive, self.form.leader, lim.rho_com, lim.sensing_range, self.params, self.obstacle_tree
+        )
+        out = licm_commands(inputs, self.srm, self.params)
+        u = np.where(self.alive[:, None], out.u, 0.0)
+        self.heading = update_heading(self.heading, u)
+        record = TickRecord(self.tick, self.q, u, self.heading, self.alive.copy(), out.srm_active, out.triggered, self.form.leader)
+        self.srm = out.srm
+        self.q = physics.step(self.q, u, lim.dt, lim.v_max, self.alive)
+        self.tick += 1
+        return record
+
+    def done(self) -> str | None:
+        """Why the run should stop now, or None."""
+        stop = self.scenario.stop
+        if stop_reached(self.q, self.form, self.form.leader, self.alive, stop.arrival_tolerance, stop.formation_tolerance):
+            return "arrived"
+        if self.tick >= stop.k_max:
+            return "k_max"
+        return None
+
+    def final_record(self) -> TickRecord:
+        n = self.form.n
+        return TickRecord(
+            self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm.hold > 0, np.zeros(n, dtype=bool), self.form.leader
+        )
+
+
+def stop_reached(
+    q: np.ndarray, form: Formation, leader: int, alive: np.ndarray, arrival_tolerance: float, formation_tolerance: float
+) -> bool:
+    """Arrived and settled: the leader within tolerance of the target and the formation formed."""
+    if not physics.arrived(q[leader], form.target, arrival_tolerance):
+        return False
+    errors = physics.formation_errors(q, form.offsets, leader, alive)
+    return bool(np.nanmax(errors) <= formation_tolerance) if np.any(alive) else True
+
+
+def run(scenario: Scenario, on_tick: Callable[[TickRecord], None] | None = None, should_stop: Callable[[], bool] | None = None) -> EngineResult:
+    """Run to arrival or ``k_max``; ``on_tick`` sees every tick including the final pose."""
+    engine = Engine(scenario)
+    reason = None
+    while reason is None:
+        if should_stop is not None and should_stop():
+            reason = "interrupted"
+            break
+        record = engine.step()
+        if on_tick is not None:
+            on_tick(record)
+        reason = engine.done()
+    if on_tick is not None:
+        on_tick(engine.final_record())
+    return EngineResult(engine.tick, reason, engine.q)
+
+
+def steps_per_second(scenario: Scenario, steps: int) -> float:
+    """Time ``steps`` engine steps (no recording) and return steps per second."""
+    import time
+
+    engine = Engine(scenario)
+    engine.step()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        engine.step()
+    elapsed = time.perf_counter() - t0
+    return steps / elapsed if elapsed > 0 else math.inf

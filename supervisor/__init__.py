@@ -1,0 +1,1 @@
+"""Supervisor side: launching, monitoring, fault injection, results and plots."""

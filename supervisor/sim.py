@@ -1,0 +1,32 @@
+"""``licm-swarm sim``: run a scenario in the in-process engine and write its run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from licm_swarm import engine
+from licm_swarm.config import Scenario
+from licm_swarm.supervisor.results import RunWriter, default_run_dir
+
+
+def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print) -> int:
+    """Run to arrival or k_max; exit code 0 when the run completed (Ctrl-C gives 130)."""
+    run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
+    writer = RunWriter(run_dir, scenario, mode="sim")
+    writer.event("start", 0, n=scenario.n, engine="in-process")
+    try:
+        result = engine.run(scenario, on_tick=writer.record)
+    except KeyboardInterrupt:
+        metrics = writer.close(complete=False, reason="interrupted")
+        echo(f"interrupted at tick {metrics['ticks']}; partial run in {run_dir}")
+        return 130
+    metrics = writer.close(complete=True, reason=result.reason)
+    if plots:
+        from licm_swarm.supervisor import plots as plotting
+
+        plotting.write_all(run_dir)
+    from licm_swarm.cli import _summary_line
+
+    echo(_summary_line(metrics))
+    echo(f"run directory: {run_dir}")
+    return 0

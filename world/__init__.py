@@ -1,0 +1,1 @@
+"""World side: physics, the channel model and the world process."""
