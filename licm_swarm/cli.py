@@ -87,6 +87,42 @@ def sim(
 
 
 @app.command()
+def up(
+    shape: ShapeOpt = None,
+    agents: AgentsOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out: OutOpt = None,
+    plots: PlotOpt = True,
+    clock: Annotated[Optional[str], typer.Option("--clock", help="lockstep (reproducible barrier) or realtime (fixed rate).")] = None,
+    rate: Annotated[Optional[float], typer.Option("--rate", help="Realtime tick rate in Hz.")] = None,
+    topology: Annotated[str, typer.Option("--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.", envvar="LICM_TOPOLOGY")] = "peer",
+    run_id: Annotated[Optional[str], typer.Option("--run-id", help="Key prefix licm/<run-id>/ (default random).", envvar="LICM_RUN_ID")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
+) -> None:
+    """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
+    from licm_swarm.supervisor.launch import UpOptions, run_up
+
+    overrides = list(set_ or [])
+    if clock is not None:
+        overrides.append(f"clock.mode={json.dumps(clock)}")
+    if rate is not None:
+        overrides.append(f"clock.rate_hz={rate}")
+    if topology not in ("peer", "router"):
+        fail(f"--topology {topology!r}: use peer or router")
+    scenario = load_scenario(shape, config, agents, overrides)
+    try:
+        from licm_swarm.wire import check_run_id
+
+        if run_id is not None:
+            check_run_id(run_id)
+    except ValueError as exc:
+        fail(str(exc))
+    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id))
+    raise typer.Exit(code)
+
+
+@app.command()
 def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory.")]) -> None:
     """(Re)draw the figures of a run directory."""
     from licm_swarm.supervisor import plots

@@ -1,6 +1,727 @@
-"""Figures of a run (placeholder until the plotting module lands)."""
+"""Figures of a run directory: the paths, the paper's four scenes and the error curves.
+
+``write_all(run_dir)`` reads ``scenario.json``, the trajectory (``trajectory.npz``, or the streamed
+CSV of a partial run) and ``events.jsonl`` and writes three PNGs next to them:
+
+- ``paths.png``   every agent's path, the obstacles (black x, the paper's style) with their action
+  range ``rho_m``, start positions, the target, the formation outline at several instants, SRM
+  triggers, collisions, lost agents, and an inset zoom on the first obstacle the formation meets
+  (the paper's "local enlarged figure");
+- ``scenes.png``  the paper's four scenes: (a) start, (b) the leader meets the first obstacle,
+  (c) a follower meets an obstacle, (d) the last tick;
+- ``errors.png``  formation error (max and rms), the leader's distance to the target and the
+  clearances (nearest obstacle, nearest other agent) against the tick, with SRM triggers.
+
+The pure parts (which ticks the scenes show, the error and distance series) are small functions of
+numpy arrays so they can be tested without drawing. Figures are built as ``matplotlib.figure.Figure``
+objects rendered by the Agg canvas: nothing is registered with pyplot, no display is needed, and
+every figure is freed once written.
+
+Indices: ``k`` below is a row of the trajectory arrays (``traj.tick[k]`` is its tick number); agent
+indices are 0-based, labels are the paper's (``Leader``, followers ``R1``, ``R2``, ...).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display, ever; harmless when the backend is already Agg
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+from scipy.spatial import cKDTree
+
+from licm_swarm.config import Scenario, load_json
+from licm_swarm.engine import Formation
+from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
+
+DPI = 130
+LEADER_COLOR = "#d62728"
+OBSTACLE_RANGE_COLOR = "#7f7f7f"
+SRM_COLOR = "#ff7f0e"  # curves (errors.png): no agent colours there
+SRM_MARKER_COLOR = "#ffe100"  # markers on paths, black-edged: distinct from every agent colour
+COLLISION_COLOR = "#9400d3"
+TARGET_COLOR = "#ffd700"
+MAX_LEGEND_AGENTS = 16
+
+
+# -------------------------------------------------------------------------------------------------
+# pure parts
+# -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scene:
+    """One panel of the scenes figure: which trajectory row it shows and whether its event happened."""
+
+    title: str  # e.g. "(b) leader meets an obstacle"
+    index: int  # row of the trajectory arrays
+    happened: bool  # False: the event never happened and ``index`` is a fallback (nearest approach)
+
+
+def obstacle_distances(q: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """Distance of every agent to its nearest obstacle, (K, N); ``inf`` when there are no obstacles.
+
+    ``q`` is (K, N, 2) positions, ``obstacles`` (M, 2) points (same length unit).
+    """
+    q = np.asarray(q, dtype=float)
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+    if len(obstacles) == 0:
+        return np.full(q.shape[:2], np.inf)
+    dist, _ = cKDTree(obstacles).query(q.reshape(-1, 2))
+    return np.asarray(dist, dtype=float).reshape(q.shape[:2])
+
+
+def leader_positions(q: np.ndarray, leader: np.ndarray) -> np.ndarray:
+    """The leader's position at every row, (K, 2), following ``leader`` (K,) 0-based (failover-safe)."""
+    return q[np.arange(len(q)), np.asarray(leader, dtype=np.int64)]
+
+
+def formation_error_series(
+    q: np.ndarray, offsets: np.ndarray, leader: np.ndarray, alive: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Max and rms formation error over live agents at every row, two (K,) arrays.
+
+    The error of agent i is ``|(q_i - q_leader) - (d_i - d_leader)|`` with the leader of that row;
+    the leader counts with its error 0, as in ``metrics.json``. NaN where no agent is alive.
+    ``q`` (K, N, 2), ``offsets`` (N, 2), ``leader`` (K,) 0-based, ``alive`` (K, N) bool.
+    """
+    q = np.asarray(q, dtype=float)
+    offsets = np.asarray(offsets, dtype=float)
+    leader = np.asarray(leader, dtype=np.int64)
+    alive = np.asarray(alive, dtype=bool)
+    rel = q - leader_positions(q, leader)[:, None, :]
+    want = offsets[None, :, :] - offsets[leader][:, None, :]
+    err = np.where(alive, np.linalg.norm(rel - want, axis=2), np.nan)
+    live = alive.any(axis=1)
+    err_max = np.full(len(q), np.nan)
+    err_rms = np.full(len(q), np.nan)
+    if live.any():
+        err_max[live] = np.nanmax(err[live], axis=1)
+        err_rms[live] = np.sqrt(np.nanmean(err[live] ** 2, axis=1))
+    return err_max, err_rms
+
+
+def target_distance_series(q: np.ndarray, leader: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The leader's distance to the target at every row, (K,)."""
+    return np.linalg.norm(leader_positions(q, leader) - np.asarray(target, dtype=float), axis=1)
+
+
+def agent_separation_series(q: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """Smallest distance between two live agents at every row, (K,); ``inf`` with fewer than two."""
+    q = np.asarray(q, dtype=float)
+    n = q.shape[1]
+    if n < 2:
+        return np.full(len(q), np.inf)
+    i, j = np.triu_indices(n, 1)
+    d = np.linalg.norm(q[:, i] - q[:, j], axis=2)
+    both = alive[:, i] & alive[:, j]
+    d = np.where(both, d, np.inf)
+    return d.min(axis=1)
+
+
+def _first_within(dist: np.ndarray, rho_m: float) -> int | None:
+    hits = np.flatnonzero(dist <= rho_m)
+    return int(hits[0]) if len(hits) else None
+
+
+def choose_scenes(
+    q: np.ndarray,
+    leader: np.ndarray,
+    alive: np.ndarray,
+    obstacles: np.ndarray,
+    rho_m: float,
+    arrived: bool = True,
+) -> list[Scene]:
+    """The four scenes of the paper's figure, as rows of the trajectory.
+
+    (a) the first row; (b) the first row where the leader (of that row) is within ``rho_m`` of an
+    obstacle; (c) the first row where a live follower is; (d) the last row. When (b) or (c) never
+    happens, the scene falls back to the row of nearest approach (``happened`` False); without any
+    obstacle at all, to the middle row. ``arrived`` only names scene (d).
+    """
+    q = np.asarray(q, dtype=float)
+    leader = np.asarray(leader, dtype=np.int64)
+    alive = np.asarray(alive, dtype=bool)
+    k = len(q)
+    if k == 0:
+        raise ValueError("empty trajectory")
+    rows = np.arange(k)
+    dist = np.where(alive, obstacle_distances(q, obstacles), np.inf)
+    is_leader = np.zeros_like(alive)
+    is_leader[rows, leader] = True
+    lead_d = np.where(is_leader, dist, np.inf).min(axis=1)
+    foll_d = np.where(is_leader, np.inf, dist).min(axis=1)
+
+    def encounter(d: np.ndarray, what: str, tag: str) -> Scene:
+        hit = _first_within(d, rho_m)
+        if hit is not None:
+            return Scene(f"{tag} {what} meets an obstacle", hit, True)
+        nearest = int(np.argmin(d)) if np.isfinite(d).any() else k // 2
+        return Scene(f"{tag} {what}: no encounter (nearest approach)", nearest, False)
+
+    return [
+        Scene("(a) start", 0, True),
+        encounter(lead_d, "leader", "(b)"),
+        encounter(foll_d, "follower", "(c)"),
+        Scene("(d) arrival" if arrived else "(d) end (target not reached)", k - 1, arrived),
+    ]
+
+
+def outline_indices(q: np.ndarray, leader: np.ndarray, count: int = 6) -> list[int]:
+    """Rows at which to draw the formation outline: the first, the last and, in between, rows evenly
+    spaced in the leader's progress (the running maximum of its distance from its start: not time,
+    so outlines spread out where the formation moves, and blind to a leader chattering in place).
+    An intermediate row whose leader is within half a spacing of a neighbouring kept row's leader is
+    dropped, so a formation that stalls is not drawn twice in the same place."""
+    k = len(q)
+    if k == 0:
+        return []
+    path = leader_positions(np.asarray(q, dtype=float), leader)
+    s = np.maximum.accumulate(np.linalg.norm(path - path[0], axis=1))
+    if k <= 2 or count <= 2 or s[-1] <= 0:
+        return sorted({0, k - 1})
+    picks = np.clip(np.searchsorted(s, np.linspace(0, s[-1], count)), 0, k - 1)
+    gap = 0.5 * s[-1] / (count - 1)
+
+    def near(a: int, b: int) -> bool:
+        return bool(np.linalg.norm(path[a] - path[b]) < gap)
+
+    kept = [k - 1]
+    for p in picks[-2:0:-1]:
+        if 0 < p < kept[-1] and not near(p, kept[-1]) and not near(p, 0):
+            kept.append(int(p))
+    kept.append(0)
+    return sorted(set(kept))
+
+
+def event_rows(tick: np.ndarray, events: list[dict[str, Any]], kind: str) -> list[tuple[int, dict[str, Any]]]:
+    """(row, event) for every event of ``kind`` whose tick is in the trajectory (row = its index)."""
+    tick = np.asarray(tick)
+    out = []
+    for ev in events:
+        if ev.get("kind") != kind or "tick" not in ev:
+            continue
+        row = int(np.searchsorted(tick, ev["tick"]))
+        if row < len(tick) and tick[row] == ev["tick"]:
+            out.append((row, ev))
+    return out
+
+
+def srm_trigger_rows(traj: Trajectory, events: list[dict[str, Any]]) -> list[tuple[int, int]]:
+    """(row, agent 0-based) of every SRM trigger: from the events, else the rising edges of
+    ``srm_active`` (a run without an events file)."""
+    found = [(row, int(ev["agent"]) - 1) for row, ev in event_rows(traj.tick, events, "srm_trigger") if "agent" in ev]
+    if found or any(ev.get("kind") == "start" for ev in events):
+        return found
+    active = np.asarray(traj.srm_active, dtype=bool)
+    rising = active[1:] & ~active[:-1]
+    rows, agents = np.nonzero(np.vstack([active[:1], rising]))
+    return [(int(r), int(a)) for r, a in zip(rows, agents)]
+
+
+def death_rows(alive: np.ndarray) -> dict[int, int]:
+    """Agent (0-based) -> last row it was alive, for every agent dead at the end of the run."""
+    alive = np.asarray(alive, dtype=bool)
+    out = {}
+    for i in np.flatnonzero(~alive[-1]):
+        rows = np.flatnonzero(alive[:, i])
+        out[int(i)] = int(rows[-1]) if len(rows) else 0
+    return out
+
+
+def agent_labels(n: int, leader: int) -> list[str]:
+    """The paper's names: the leader is ``Leader``, follower i (1-based id) is ``R<i>``."""
+    return ["Leader" if i == leader else f"R{i + 1}" for i in range(n)]
+
+
+def emptiest_corner(
+    points: np.ndarray, xlim: tuple[float, float], ylim: tuple[float, float], frac: float = 0.38
+) -> tuple[str, float]:
+    """The axes corner ('upper left', ...) whose ``frac`` x ``frac`` box holds the fewest points,
+    and the fraction of the points in it (0 when the corner is empty)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    u = (points[:, 0] - xlim[0]) / (xlim[1] - xlim[0])
+    v = (points[:, 1] - ylim[0]) / (ylim[1] - ylim[0])
+    boxes = {
+        "upper left": (u < frac) & (v > 1 - frac),
+        "lower right": (u > 1 - frac) & (v < frac),
+        "upper right": (u > 1 - frac) & (v > 1 - frac),
+        "lower left": (u < frac) & (v < frac),
+    }
+    best = min(boxes, key=lambda name: int(boxes[name].sum()))  # ties: first in the order above
+    return best, float(boxes[best].sum()) / max(len(points), 1)
+
+
+# -------------------------------------------------------------------------------------------------
+# drawing
+# -------------------------------------------------------------------------------------------------
+@dataclass
+class _Run:
+    """Everything a figure needs, loaded once."""
+
+    dir: Path
+    scenario: Scenario
+    form: Formation
+    traj: Trajectory
+    events: list[dict[str, Any]]
+    metrics: dict[str, Any]
+
+    @property
+    def n(self) -> int:
+        return self.form.n
+
+    @property
+    def rho_m(self) -> float:
+        return float(self.scenario.gains.rho_m)
+
+    @functools.cached_property
+    def obstacle_tree(self) -> cKDTree:
+        return cKDTree(self.form.obstacles)
+
+    @property
+    def start_leader(self) -> int:
+        return int(self.traj.leader[0])
+
+    def colors(self) -> list[Any]:
+        n, lead = self.n, self.start_leader
+        followers = [i for i in range(n) if i != lead]
+        if len(followers) <= 9:
+            palette = [c for j, c in enumerate(matplotlib.colormaps["tab10"].colors) if j != 3]  # no red
+        elif len(followers) <= 18:
+            palette = [c for j, c in enumerate(matplotlib.colormaps["tab20"].colors) if j not in (6, 7)]
+        else:
+            cmap = matplotlib.colormaps["viridis"]
+            palette = [cmap(x) for x in np.linspace(0.0, 0.9, len(followers))]
+        out: list[Any] = [None] * n
+        for j, i in enumerate(followers):
+            out[i] = palette[j % len(palette)]
+        out[lead] = LEADER_COLOR
+        return out
+
+    def edges(self) -> list[tuple[int, int]]:
+        return [(int(i), int(j)) for i, j in zip(self.form.edge_i, self.form.edge_j) if i < j]
+
+    def status(self) -> str:
+        m = self.metrics
+        if not m.get("complete", False):
+            return f"partial run, {len(self.traj.tick) - 1} ticks"
+        if m.get("arrived"):
+            return f"arrived at k={m.get('arrival_tick')}"
+        return f"not arrived ({m.get('reason', 'ended')}, k={m.get('ticks')})"
+
+
+def _load(run_dir: Path) -> _Run:
+    run_dir = Path(run_dir)
+    scenario = load_json(run_dir / "scenario.json")
+    traj = load_trajectory(run_dir)
+    if len(traj.tick) == 0:
+        raise ValueError(f"{run_dir}: empty trajectory")
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        metrics = {"complete": False}
+    return _Run(run_dir, scenario, Formation.from_scenario(scenario), traj, read_events(run_dir), metrics)
+
+
+def _save(fig: Figure, path: Path, tight: bool = False) -> Path:
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI, **({"bbox_inches": "tight", "pad_inches": 0.12} if tight else {}))
+    fig.clear()
+    return path
+
+
+def _square_limits(points: np.ndarray, margin: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    lo = points.min(axis=0) - margin
+    hi = points.max(axis=0) + margin
+    return (float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1]))
+
+
+def _draw_obstacles(ax: Axes, run: _Run, size: float = 60) -> None:
+    obs = run.form.obstacles
+    if len(obs):
+        ax.scatter(obs[:, 0], obs[:, 1], marker="x", s=size, c="black", linewidths=2.0, zorder=6)
+
+
+def _draw_ranges(ax: Axes, run: _Run, resolution: int = 300) -> None:
+    """Shade the union of the obstacles' action ranges (distance <= rho_m) over the axes' current
+    limits: one region, so overlapping ranges do not pile up into dark blobs. Call after set_xlim."""
+    if len(run.form.obstacles) == 0:
+        return
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    xs, ys = np.linspace(x0, x1, resolution), np.linspace(y0, y1, resolution)
+    gx, gy = np.meshgrid(xs, ys)
+    dist, _ = run.obstacle_tree.query(np.column_stack([gx.ravel(), gy.ravel()]))
+    dist = dist.reshape(gx.shape)
+    if dist.min() > run.rho_m:
+        return
+    ax.contourf(gx, gy, dist, levels=[-1.0, run.rho_m], colors=[OBSTACLE_RANGE_COLOR], alpha=0.16, zorder=1)
+    ax.contour(gx, gy, dist, levels=[run.rho_m], colors=[OBSTACLE_RANGE_COLOR], linewidths=0.6, linestyles="--", zorder=1)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+
+
+def _draw_target(ax: Axes, run: _Run, size: float = 260) -> None:
+    t = run.form.target
+    ax.scatter([t[0]], [t[1]], marker="*", s=size, c=TARGET_COLOR, edgecolors="black", linewidths=0.8, zorder=7)
+    tol = float(run.scenario.stop.arrival_tolerance)
+    ax.add_patch(Circle(tuple(t), tol, fill=False, edgecolor="black", linewidth=0.6, linestyle=":", zorder=6))
+
+
+def _draw_outline(ax: Axes, run: _Run, k: int, colors: list[Any], alpha: float, dot: float = 22, label_tick: bool = False) -> None:
+    q, alive = run.traj.q[k], run.traj.alive[k]
+    segs = [(q[i], q[j]) for i, j in run.edges() if alive[i] and alive[j]]
+    if segs:
+        ax.add_collection(LineCollection(segs, colors="0.25", linewidths=0.9, alpha=alpha, zorder=4))
+    lead = int(run.traj.leader[k])
+    live = np.flatnonzero(alive)
+    followers = [i for i in live if i != lead]
+    if followers:
+        ax.scatter(q[followers, 0], q[followers, 1], s=dot, c=[colors[i] for i in followers], edgecolors="black",
+                   linewidths=0.4, alpha=max(alpha, 0.6), zorder=5)
+    if alive[lead]:
+        ax.scatter([q[lead, 0]], [q[lead, 1]], s=dot * 2.2, marker="D", c=LEADER_COLOR, edgecolors="black",
+                   linewidths=0.6, alpha=max(alpha, 0.6), zorder=5)
+    if label_tick:
+        ax.annotate(f"k={int(run.traj.tick[k])}", q[lead], xytext=(6, -10), textcoords="offset points", fontsize=7,
+                    color="0.3", zorder=8)
+
+
+def _paths(ax: Axes, run: _Run, colors: list[Any], lw: float = 1.3, labels: bool = True) -> list[Line2D]:
+    handles = []
+    names = agent_labels(run.n, run.start_leader)
+    handovers = _handover_rows(run.traj.leader)
+    if handovers:
+        names[run.start_leader] = f"R{run.start_leader + 1}, leader to k={int(run.traj.tick[handovers[0]])}"
+    q, alive = run.traj.q, run.traj.alive
+    many = run.n > MAX_LEGEND_AGENTS
+    order = [run.start_leader] + [i for i in range(run.n) if i != run.start_leader]  # legend: leader first
+    for i in order:
+        rows = np.flatnonzero(alive[:, i])
+        end = rows[-1] + 1 if len(rows) else 1
+        is_lead = i == run.start_leader
+        label = names[i] if labels and (is_lead or not many) else None
+        (line,) = ax.plot(q[:end, i, 0], q[:end, i, 1], color=colors[i], lw=lw * (1.6 if is_lead else 1.0),
+                          label=label, zorder=3 if is_lead else 2)
+        if label:
+            handles.append(line)
+    if labels and many:
+        handles.append(Line2D([], [], color=colors[(run.start_leader + 1) % run.n], lw=lw,
+                              label=f"followers ({run.n - 1})"))
+    return handles
+
+
+def _markers(ax: Axes, run: _Run, srm: list[tuple[int, int]], collisions: list[tuple[int, dict[str, Any]]],
+             deaths: dict[int, int], handovers: list[int], size: float = 1.0) -> list[Line2D]:
+    """SRM triggers, collisions, lost agents and leader handovers; the legend handles of those present."""
+    q = run.traj.q
+    handles = []
+    if srm:
+        pts = np.array([q[r, a] for r, a in srm])
+        ax.scatter(pts[:, 0], pts[:, 1], marker="^", s=42 * size, c=SRM_MARKER_COLOR, edgecolors="black", linewidths=0.8, zorder=8)
+        handles.append(Line2D([], [], ls="", marker="^", mfc=SRM_MARKER_COLOR, mec="black", mew=0.8, ms=7, label=f"SRM trigger ({len(srm)})"))
+    pts = np.array([q[r, int(ev["agent"]) - 1] for r, ev in collisions if "agent" in ev]).reshape(-1, 2)
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], marker="o", s=60 * size, facecolors="none", edgecolors=COLLISION_COLOR, linewidths=1.4, zorder=8)
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec=COLLISION_COLOR, mew=1.4, label=f"collision ({len(collisions)})"))
+    if deaths:
+        pts = np.array([q[r, a] for a, r in deaths.items()])
+        ax.scatter(pts[:, 0], pts[:, 1], marker="X", s=110 * size, c="white", edgecolors="black", linewidths=1.3, zorder=9)
+        if size >= 1:
+            for a, r in deaths.items():
+                ax.annotate(f"R{a + 1} lost (k={int(run.traj.tick[r])})", q[r, a], xytext=(7, 5), textcoords="offset points",
+                            fontsize=7.5, zorder=9)
+        handles.append(Line2D([], [], ls="", marker="X", mfc="white", mec="black", ms=9, label="agent lost"))
+    if handovers:
+        pts = np.array([q[r, run.traj.leader[r]] for r in handovers])
+        ax.scatter(pts[:, 0], pts[:, 1], marker="D", s=80 * size, facecolors="none", edgecolors=LEADER_COLOR, linewidths=1.5, zorder=9)
+        handles.append(Line2D([], [], ls="", marker="D", mfc="none", mec=LEADER_COLOR, mew=1.5, label="new leader"))
+    return handles
+
+
+def _handover_rows(leader: np.ndarray) -> list[int]:
+    return [int(r) for r in np.flatnonzero(np.diff(np.asarray(leader)) != 0) + 1]
+
+
+def _zoom_region(run: _Run) -> tuple[int, np.ndarray] | None:
+    """(row, obstacle) of the first obstacle any live agent comes within rho_m of, if any."""
+    obs = run.form.obstacles
+    if len(obs) == 0:
+        return None
+    dist = np.where(run.traj.alive, obstacle_distances(run.traj.q, obs), np.inf)
+    row = _first_within(dist.min(axis=1), run.rho_m)
+    if row is None:
+        return None
+    agent = int(np.argmin(dist[row]))
+    _, j = cKDTree(obs).query(run.traj.q[row, agent])
+    return row, obs[int(j)]
+
+
+def _obstacle_handles(run: _Run) -> list[Line2D]:
+    if len(run.form.obstacles) == 0:
+        return []
+    return [
+        Line2D([], [], ls="", marker="x", color="black", mew=2, ms=8, label="obstacle"),
+        Line2D([], [], ls="", marker="o", ms=11, mfc=(0.5, 0.5, 0.5, 0.2), mec=OBSTACLE_RANGE_COLOR,
+               label=f"action range ρm={run.rho_m:g}"),
+    ]
+
+
+def plot_paths(run: _Run, path: Path) -> Path:
+    q, n = run.traj.q, run.n
+    colors = run.colors()
+    fig = Figure(figsize=(9.2, 7.4))
+    fig.subplots_adjust(left=0.08, right=0.80, bottom=0.07, top=0.95)
+    ax = fig.add_subplot()
+    _draw_obstacles(ax, run)
+    _draw_target(ax, run)
+    outlines = outline_indices(q, run.traj.leader, 6)
+    for m, k in enumerate(outlines):
+        _draw_outline(ax, run, k, colors, alpha=0.35 + 0.55 * m / max(len(outlines) - 1, 1), label_tick=True)
+    handles = _paths(ax, run, colors)
+    ax.scatter(q[0, :, 0], q[0, :, 1], s=40, facecolors="white", edgecolors=colors, linewidths=1.5, zorder=6)
+    srm = srm_trigger_rows(run.traj, run.events)
+    collisions = event_rows(run.traj.tick, run.events, "collision")
+    deaths = death_rows(run.traj.alive)
+    handovers = _handover_rows(run.traj.leader)
+    handles += _markers(ax, run, srm, collisions, deaths, handovers)
+    handles += [
+        Line2D([], [], ls="", marker="o", mfc="white", mec="0.3", mew=1.5, label="start"),
+        Line2D([], [], color="0.25", lw=0.9, marker="o", ms=4, mfc="0.5", mec="black", label="formation at k"),
+        *_obstacle_handles(run),
+        Line2D([], [], ls="", marker="*", ms=14, mfc=TARGET_COLOR, mec="black", label="target"),
+    ]
+    pts = np.vstack([q.reshape(-1, 2), run.form.obstacles.reshape(-1, 2), run.form.target[None, :]])
+    xlim, ylim = _square_limits(pts, max(run.rho_m, 0.8) + 0.3)
+    ax.set_xlim(xlim)
+    ax.set_ylim(ylim)
+    ax.set_aspect("equal", adjustable="box")
+    _draw_ranges(ax, run, 400)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.grid(True, alpha=0.25)
+    ax.set_title(f"{run.scenario.name}: paths of {n} agents ({run.status()})")
+    # legend outside the axes, anchored to its right edge (which moves with the equal-aspect box);
+    # the figure is saved with a tight bounding box so nothing is clipped
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8.5,
+              frameon=False, ncol=2 if len(handles) > 26 else 1)
+    zoom = _zoom_region(run)
+    if zoom is not None:
+        _inset(ax, run, colors, zoom, srm, collisions, deaths, xlim, ylim)
+    return _save(fig, path, tight=True)
+
+
+def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray], srm: list[tuple[int, int]],
+           collisions: list[tuple[int, dict[str, Any]]], deaths: dict[int, int], xlim: tuple[float, float],
+           ylim: tuple[float, float]) -> None:
+    row, centre = zoom
+    half = 2.2 * run.rho_m
+    # paths, and the obstacles (weighted: the inset must not hide one) compete for the corners
+    busy = np.vstack([run.traj.q[::3].reshape(-1, 2), np.repeat(run.form.obstacles.reshape(-1, 2), 25, axis=0)])
+    corner, crowded = emptiest_corner(busy, xlim, ylim)
+    if crowded > 0.02:  # no free corner: an inset would hide part of the paths
+        return
+    size = 0.34
+    # leave room for the inset's own tick labels (left and below it) inside the main axes
+    x0 = 0.075 if "left" in corner else 0.985 - size
+    y0 = 0.07 if "lower" in corner else 0.955 - size
+    axins = ax.inset_axes([x0, y0, size, size])
+    _draw_obstacles(axins, run, size=40)
+    _paths(axins, run, colors, lw=1.1, labels=False)
+    _draw_outline(axins, run, row, colors, alpha=0.9, dot=16)
+    _markers(axins, run, srm, collisions, deaths, [], size=0.7)
+    axins.set_xlim(centre[0] - half, centre[0] + half)
+    axins.set_ylim(centre[1] - half, centre[1] + half)
+    axins.set_aspect("equal")
+    _draw_ranges(axins, run, 200)
+    axins.tick_params(labelsize=6.5)
+    axins.set_title(f"first obstacle, formation at k={int(run.traj.tick[row])}", fontsize=7.5)
+    axins.set_facecolor("white")
+    ax.indicate_inset_zoom(axins, edgecolor="0.35")
+
+
+def plot_scenes(run: _Run, path: Path) -> Path:
+    traj, form = run.traj, run.form
+    colors = run.colors()
+    arrived = bool(target_distance_series(traj.q[-1:], traj.leader[-1:], form.target)[0] <= run.scenario.stop.arrival_tolerance)
+    scenes = choose_scenes(traj.q, traj.leader, traj.alive, form.obstacles, run.rho_m, arrived=arrived)
+    # one window size for all panels (comparable scale): the widest formation plus the action range
+    live_q = np.where(traj.alive[..., None], traj.q, np.nan)
+    spread = np.nanmax(np.abs(live_q - np.nanmean(live_q, axis=1, keepdims=True)))
+    half = float(np.nan_to_num(spread, nan=1.0)) + run.rho_m + 1.0
+    fig = Figure(figsize=(9.6, 9.6), layout="constrained")
+    axes = fig.subplots(2, 2)
+    lead_path = leader_positions(traj.q, traj.leader)
+    for ax, scene in zip(axes.flat, scenes):
+        k = scene.index
+        _draw_obstacles(ax, run)
+        _draw_target(ax, run)
+        for i in range(run.n):
+            ax.plot(traj.q[: k + 1, i, 0], traj.q[: k + 1, i, 1], color=colors[i], lw=1.0, alpha=0.35, zorder=2)
+        _draw_desired(ax, run, k)
+        _draw_outline(ax, run, k, colors, alpha=1.0, dot=40)
+        _draw_commands(ax, run, k, half)
+        hot = np.flatnonzero(traj.alive[k] & traj.srm_active[k])
+        if len(hot):
+            ax.scatter(traj.q[k, hot, 0], traj.q[k, hot, 1], s=170, facecolors="none", edgecolors=SRM_MARKER_COLOR, linewidths=2.5, zorder=4)
+        lost = np.flatnonzero(~traj.alive[k])
+        if len(lost):
+            ax.scatter(traj.q[k, lost, 0], traj.q[k, lost, 1], marker="X", s=110, c="white", edgecolors="black", linewidths=1.3, zorder=9)
+        if run.n <= 12:
+            for i in np.flatnonzero(traj.alive[k]):
+                name = "Leader" if i == traj.leader[k] else f"R{i + 1}"
+                ax.annotate(name, traj.q[k, i], xytext=(-5, 6), textcoords="offset points", fontsize=7.5, ha="right",
+                            color="0.15", zorder=9)
+        centre = np.nanmean(live_q[k], axis=0) if traj.alive[k].any() else lead_path[k]
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_aspect("equal")
+        _draw_ranges(ax, run, 250)
+        ax.grid(True, alpha=0.25)
+        ax.tick_params(labelsize=8)
+        title = f"{scene.title}\nk={int(traj.tick[k])}"
+        ax.set_title(title, fontsize=10, color="black" if scene.happened else "0.4")
+    legend = [
+        Line2D([], [], ls="", marker="D", mfc=LEADER_COLOR, mec="black", ms=7, label="leader"),
+        Line2D([], [], ls="", marker="o", mfc=colors[(run.start_leader + 1) % run.n], mec="black", ms=6, label="follower"),
+        Line2D([], [], color="0.25", lw=0.9, label="graph edge"),
+        Line2D([], [], color="0.45", lw=0.8, ls="--", marker="o", mfc="none", ms=6, label="desired shape"),
+        Line2D([], [], color="0.1", lw=1.0, marker=r"$\rightarrow$", ms=9, ls="", label="command u"),
+        *_obstacle_handles(run),
+        Line2D([], [], ls="", marker="*", ms=13, mfc=TARGET_COLOR, mec="black", label="target"),
+    ]
+    if (~traj.alive).any():
+        legend.append(Line2D([], [], ls="", marker="X", mfc="white", mec="black", ms=9, label="agent lost"))
+    if traj.srm_active.any():
+        legend.append(Line2D([], [], ls="", marker="o", ms=13, mfc="none", mec=SRM_MARKER_COLOR, mew=2.5, label="SRM active"))
+    fig.legend(handles=legend, loc="outside lower center", ncol=4, fontsize=8.5, frameon=False)
+    fig.suptitle(f"{run.scenario.name}: four scenes ({run.status()})")
+    return _save(fig, path)
+
+
+def _draw_desired(ax: Axes, run: _Run, k: int) -> None:
+    """The desired shape placed on the leader of row k (hollow circles, dashed edges)."""
+    lead = int(run.traj.leader[k])
+    want = run.traj.q[k, lead] + run.form.offsets - run.form.offsets[lead]
+    segs = [(want[i], want[j]) for i, j in run.edges()]
+    if segs:
+        ax.add_collection(LineCollection(segs, colors="0.45", linewidths=0.8, linestyles="--", alpha=0.7, zorder=3))
+    ax.scatter(want[:, 0], want[:, 1], s=40, facecolors="none", edgecolors="0.45", linewidths=0.8, zorder=3)
+
+
+def _draw_commands(ax: Axes, run: _Run, k: int, half: float) -> None:
+    q, u, alive = run.traj.q[k], run.traj.u[k], run.traj.alive[k]
+    v_max = float(run.scenario.limits.v_max)
+    live = np.flatnonzero(alive & (np.linalg.norm(u, axis=1) > 0))
+    if len(live) == 0:
+        return
+    scale = 0.12 * half / v_max  # an arrow at full speed is 12 % of the window's half-width
+    ax.quiver(q[live, 0], q[live, 1], u[live, 0] * scale, u[live, 1] * scale, angles="xy", scale_units="xy", scale=1,
+              width=0.006, color="0.1", zorder=7)
+
+
+def plot_errors(run: _Run, path: Path) -> Path:
+    traj, form = run.traj, run.form
+    t = traj.tick
+    err_max, err_rms = formation_error_series(traj.q, form.offsets, traj.leader, traj.alive)
+    dist = target_distance_series(traj.q, traj.leader, form.target)
+    clear = np.where(traj.alive, obstacle_distances(traj.q, form.obstacles), np.inf).min(axis=1)
+    sep = agent_separation_series(traj.q, traj.alive)
+    tol = float(run.scenario.stop.arrival_tolerance)
+    lim = run.scenario.limits
+
+    fig = Figure(figsize=(9.0, 8.6), layout="constrained")
+    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
+    ax1.plot(t, err_max, color="C0", lw=1.4, label="max over agents")
+    ax1.plot(t, err_rms, color="C2", lw=1.2, label="rms over agents")
+    ax1.axhline(run.scenario.stop.formation_tolerance, color="0.4", ls=":", lw=1.0,
+                label=f"formation tolerance {run.scenario.stop.formation_tolerance:g}")
+    ax1.set_ylabel("formation error")
+    ax2.plot(t, dist, color=LEADER_COLOR, lw=1.4, label="leader to target")
+    ax2.axhline(tol, color="0.4", ls=":", lw=1.0, label=f"arrival tolerance {tol:g}")
+    ax2.set_ylabel("distance to target")
+    if np.isfinite(clear).any():
+        ax3.plot(t, np.where(np.isfinite(clear), clear, np.nan), color="black", lw=1.2, label="nearest obstacle")
+        ax3.axhline(run.rho_m, color="0.4", ls="--", lw=1.0, label=f"action range ρm={run.rho_m:g}")
+        ax3.axhline(lim.agent_radius + lim.obstacle_radius, color=COLLISION_COLOR, ls=":", lw=1.0, label="agent–obstacle contact")
+    if np.isfinite(sep).any():
+        ax3.plot(t, np.where(np.isfinite(sep), sep, np.nan), color="C0", lw=1.2, label="nearest other agent")
+        ax3.axhline(2 * lim.agent_radius, color="C0", ls=":", lw=1.0, label="agent–agent contact")
+    ax3.set_ylabel("clearance")
+    ax3.set_xlabel("tick k")
+    for ax in (ax1, ax2, ax3):
+        ax.set_yscale("log")
+        ax.grid(True, which="major", alpha=0.3)
+        ax.grid(True, which="minor", alpha=0.08)
+    _event_marks(ax1, ax2, ax3, run)
+    for ax in (ax1, ax2, ax3):
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    span = max(int(t[-1] - t[0]), 1)
+    ax3.set_xlim(t[0], t[0] + span * 1.015)  # a little room so a line at the last tick shows
+    fig.suptitle(f"{run.scenario.name}: errors and clearances ({run.status()})")
+    return _save(fig, path)
+
+
+def _event_marks(ax1: Axes, ax2: Axes, ax3: Axes, run: _Run) -> None:
+    """SRM triggers as a rug along the bottom of every panel, SRM-active spans shaded, arrival,
+    collisions, lost agents and leader handovers as vertical lines."""
+    traj = run.traj
+    t = traj.tick
+    srm = srm_trigger_rows(traj, run.events)
+    active = np.asarray(traj.srm_active, dtype=bool).any(axis=1)
+    for ax in (ax1, ax2, ax3):
+        if active.any():
+            ax.fill_between(t, 0, 1, where=active, transform=ax.get_xaxis_transform(), color=SRM_COLOR, alpha=0.12,
+                            linewidth=0, step="post", label="SRM active" if ax is ax1 else None)
+        if srm:
+            ts = [t[r] for r, _ in srm]
+            ax.plot(ts, [0.02] * len(ts), ls="", marker="|", ms=12, mew=1.5, color=SRM_COLOR, transform=ax.get_xaxis_transform(),
+                    label=f"SRM trigger ({len(srm)})" if ax is ax1 else None, zorder=5)
+        for row, _ in event_rows(t, run.events, "arrival")[:1]:
+            ax.axvline(t[row], color="green", lw=1.0, ls="--", label=f"arrival k={t[row]}" if ax is ax2 else None)
+        for m, (row, ev) in enumerate(event_rows(t, run.events, "collision")):
+            ax.axvline(t[row], color=COLLISION_COLOR, lw=0.8, alpha=0.6, label="collision" if ax is ax3 and m == 0 else None)
+        for m, (a, row) in enumerate(death_rows(traj.alive).items()):
+            ax.axvline(t[row], color="black", lw=1.0, ls="-.", label="agent lost" if ax is ax1 and m == 0 else None)
+        for m, row in enumerate(_handover_rows(traj.leader)):
+            ax.axvline(t[row], color=LEADER_COLOR, lw=1.0, ls="-.", label="leader handover" if ax is ax2 and m == 0 else None)
 
 
 def write_all(run_dir: Path) -> list[Path]:
-    return []
+    """Draw the figures of a run directory into it; returns the paths of the PNGs written."""
+    run = _load(Path(run_dir))
+    return [
+        plot_paths(run, run.dir / "paths.png"),
+        plot_scenes(run, run.dir / "scenes.png"),
+        plot_errors(run, run.dir / "errors.png"),
+    ]
+
+
+__all__ = [
+    "Scene",
+    "agent_labels",
+    "agent_separation_series",
+    "choose_scenes",
+    "death_rows",
+    "emptiest_corner",
+    "event_rows",
+    "formation_error_series",
+    "leader_positions",
+    "obstacle_distances",
+    "outline_indices",
+    "plot_errors",
+    "plot_paths",
+    "plot_scenes",
+    "srm_trigger_rows",
+    "target_distance_series",
+    "write_all",
+]

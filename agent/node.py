@@ -1,0 +1,200 @@
+"""The agent process: one agent of the formation, deciding from received information only.
+
+It answers the world's two messages of every tick:
+
+- ``state(k)`` (own pose from localisation, sensed obstacles) -> publishes its pose broadcast ``pose(k)``;
+- ``rx(k)`` (the broadcasts the radio delivered) -> updates its neighbour table, computes its
+  command with :func:`licm_swarm.agent.control.licm_commands` (one agent, ``B = 1``) and publishes ``cmd(k)``.
+
+A neighbour whose latest pose is older than ``channel.stale_after`` ticks is dropped.  Every
+payload is validated; a bad one is counted and ignored.  The work is small, so it runs in the
+Zenoh callback itself (no thread hop on the hot path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from licm_swarm import engine, wire
+from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
+from licm_swarm.config import ConfigError, Scenario, load_json
+from licm_swarm.proc import become_supervised_child
+from licm_swarm.zsession import Endpoints, open_session
+
+
+class AgentBrain:
+    """Transport-free agent logic: feed it decoded messages, it returns the messages to send."""
+
+    def __init__(self, scenario: Scenario, agent_id: int) -> None:
+        form = engine.Formation.from_scenario(scenario)
+        if not 1 <= agent_id <= form.n:
+            raise ValueError(f"agent id {agent_id} is not in 1..{form.n}")
+        self.id = agent_id
+        self.i = agent_id - 1
+        self.form = form
+        self.params = LawParams.from_scenario(scenario)
+        self.stale_after = scenario.channel.stale_after
+        self.neighbours = form.neighbours[self.i]
+        self.is_leader = np.array([self.i == form.leader])
+        self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
+        self.srm = SrmState.initial(1)
+        self.tick = -1
+        self.q = np.zeros((1, 2))
+        self.obs = np.zeros((0, 2))
+        self.seq = 0
+        self.rejects: Counter[str] = Counter()
+
+    def on_state(self, msg: wire.StateMsg) -> dict | None:
+        """New tick: remember pose and sensed obstacles, return the pose broadcast to publish."""
+        if msg.k <= self.tick:
+            self.rejects["old_tick"] += 1
+            return None
+        self.tick = msg.k
+        self.q = np.array([msg.q], dtype=float)
+        self.obs = np.array(msg.obs, dtype=float).reshape(-1, 2)
+        self.seq += 1
+        return {"v": 1, "kind": "pose", "id": self.id, "k": msg.k, "seq": self.seq, "q": list(msg.q), "t": time.time()}
+
+    def on_rx(self, msg: wire.RxMsg) -> dict | None:
+        """Deliveries for the current tick: update the table and return the command to publish."""
+        if msg.k != self.tick:
+            self.rejects["wrong_tick"] += 1
+            return None
+        used = []
+        for sender, k, seq, x, y in msg.poses:
+            j = sender - 1
+            if j == self.i or j >= self.form.n or k > self.tick:
+                self.rejects["bad_delivery"] += 1
+                continue
+            used.append([sender, seq])
+            if j not in self.table or self.table[j][0] <= k:
+                self.table[j] = (k, seq, (x, y))
+        out = licm_commands(self.inputs(), self.srm, self.params)
+        self.srm = out.srm
+        u = out.u[0]
+        return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [float(u[0]), float(u[1])],
+                "srm": bool(out.srm_active[0]), "trig": bool(out.triggered[0]), "rx": used, "rej": int(sum(self.rejects.values()))}
+
+    def inputs(self) -> ControlInputs:
+        """What this agent knows now, as a batch of one (rows ordered by sender id)."""
+        fresh = {j: v for j, v in self.table.items() if self.tick - v[0] <= self.stale_after}
+        nbr = [j for j in self.neighbours if j in fresh]
+        others = sorted(fresh)
+        nbr_idx = np.array(nbr, dtype=np.int64)
+        return ControlInputs(
+            q=self.q,
+            is_leader=self.is_leader,
+            target=self.form.target,
+            nbr_owner=np.zeros(len(nbr), dtype=np.int64),
+            nbr_q=np.array([fresh[j][2] for j in nbr], dtype=float).reshape(-1, 2),
+            nbr_offset_diff=self.form.offsets[nbr_idx] - self.form.offsets[self.i],
+            agent_owner=np.zeros(len(others), dtype=np.int64),
+            agent_q=np.array([fresh[j][2] for j in others], dtype=float).reshape(-1, 2),
+            obs_owner=np.zeros(len(self.obs), dtype=np.int64),
+            obs_q=self.obs,
+        )
+
+
+class AgentNode:
+    """The process shell around :class:`AgentBrain`: Zenoh session, token, callbacks, shutdown."""
+
+    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints) -> None:
+        self.brain = AgentBrain(scenario, agent_id)
+        self.keys = wire.Keys(run_id)
+        self.endpoints = endpoints
+        self.stop = threading.Event()
+        self.world_seen = False
+        self.state_key = self.keys.state(agent_id)
+        self.rx_key = self.keys.rx(agent_id)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        brain = self.brain
+        try:
+            if key == self.state_key:
+                reply = brain.on_state(wire.decode(sample.payload.to_bytes(), wire.StateMsg, brain.id))
+                if reply is not None:
+                    self.pub_pose.put(wire.encode_raw(reply))
+            elif key == self.rx_key:
+                reply = brain.on_rx(wire.decode(sample.payload.to_bytes(), wire.RxMsg, brain.id))
+                if reply is not None:
+                    self.pub_cmd.put(wire.encode_raw(reply))
+            else:
+                brain.rejects["bad_key"] += 1
+        except wire.Reject as rej:
+            brain.rejects[rej.reason] += 1
+
+    def _on_ctl(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
+        except wire.Reject as rej:
+            self.brain.rejects[rej.reason] += 1
+            return
+        if msg.cmd == "stop":
+            self.stop.set()
+
+    def _on_world_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.world_seen = True
+        elif self.world_seen:
+            self.stop.set()  # the world is gone: nothing left to do
+
+    def run(self) -> int:
+        try:
+            session = open_session(self.endpoints)
+        except zenoh.ZError as exc:
+            print(f"licm-swarm agent {self.brain.id}: cannot open Zenoh session: {exc}", file=sys.stderr)
+            return 3
+        with session:
+            self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
+            self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
+            subs = [
+                session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
+                session.declare_subscriber(self.keys.ctl, self._on_ctl),
+                session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),
+            ]
+            # declared last: whoever sees the token also sees the subscribers above
+            token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
+            try:
+                while not self.stop.wait(0.2):
+                    pass
+            finally:
+                token.undeclare()
+                for s in subs:
+                    s.undeclare()
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="licm-swarm agent", description="One agent process of a run.")
+    parser.add_argument("--scenario", required=True, type=Path, help="resolved scenario JSON")
+    parser.add_argument("--run-id", required=True)
+    parser.add_argument("--id", required=True, type=int, help="1-based agent id")
+    parser.add_argument("--mode", default="peer")
+    parser.add_argument("--connect", action="append", default=[])
+    parser.add_argument("--listen", action="append", default=[])
+    args = parser.parse_args(argv)
+    become_supervised_child()
+    try:
+        scenario = load_json(args.scenario)
+        node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)))
+    except (ConfigError, ValueError) as exc:
+        print(f"licm-swarm agent: error: {exc}", file=sys.stderr)
+        return 2
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            signal.signal(sig, lambda *_: node.stop.set())
+    return node.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

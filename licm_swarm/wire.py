@@ -1,0 +1,218 @@
+"""Key space and wire format of a run: every key and message in one module (see docs/protocol.md).
+
+All keys live under ``licm/<run_id>/``; payloads are msgpack maps with a schema version ``v``.
+Every payload received is checked by :func:`decode` before use: size, msgpack, schema (pydantic,
+strict integers, finite floats, bounded lists) and, where the key names an agent, that the
+message claims the same agent.  Anything else raises :class:`Reject`, which nodes count and drop.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any, Literal
+
+import msgpack
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD = 1 << 20  # 1 MiB: no legitimate message comes near it
+MAX_AGENTS = 100_000
+RUN_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+# ------------------------------------------------------------------------------------------------
+# key space
+
+
+def check_run_id(run_id: str) -> str:
+    if not RUN_ID_PATTERN.match(run_id):
+        raise ValueError(f"run id {run_id!r}: use 1-64 letters, digits, '-' or '_'")
+    return run_id
+
+
+class Keys:
+    """Key expressions of one run; ids are 1-based agent ids."""
+
+    def __init__(self, run_id: str, root: str = "licm") -> None:
+        self.run_id = check_run_id(run_id)
+        self.prefix = f"{root}/{run_id}"
+
+    # world -> agent i
+    def state(self, agent: int) -> str:
+        return f"{self.prefix}/world/state/{agent}"
+
+    def rx(self, agent: int) -> str:
+        return f"{self.prefix}/world/rx/{agent}"
+
+    def to_agent(self, agent: int) -> str:
+        """Everything the world sends agent ``agent`` (state and rx)."""
+        return f"{self.prefix}/world/*/{agent}"
+
+    # agent i -> world
+    def pose(self, agent: int) -> str:
+        return f"{self.prefix}/agent/{agent}/pose"
+
+    def cmd(self, agent: int) -> str:
+        return f"{self.prefix}/agent/{agent}/cmd"
+
+    @property
+    def all_agent_uplinks(self) -> str:
+        return f"{self.prefix}/agent/*/*"
+
+    # world -> supervisor, supervisor -> everyone
+    @property
+    def telemetry(self) -> str:
+        return f"{self.prefix}/telemetry"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/status"
+
+    @property
+    def ctl(self) -> str:
+        return f"{self.prefix}/ctl"
+
+    # liveliness tokens
+    def alive_agent(self, agent: int) -> str:
+        return f"{self.prefix}/alive/agent/{agent}"
+
+    @property
+    def alive_agents(self) -> str:
+        return f"{self.prefix}/alive/agent/*"
+
+    @property
+    def alive_world(self) -> str:
+        return f"{self.prefix}/alive/world"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    def parse_agent_key(self, key: str) -> tuple[int, str] | None:
+        """``licm/<run>/agent/<id>/<kind>`` -> (id, kind); ``None`` for anything else."""
+        head = f"{self.prefix}/agent/"
+        if not key.startswith(head):
+            return None
+        rest = key[len(head) :].split("/")
+        if len(rest) != 2 or not rest[0].isdigit():
+            return None
+        return int(rest[0]), rest[1]
+
+    def parse_alive_agent(self, key: str) -> int | None:
+        head = f"{self.prefix}/alive/agent/"
+        tail = key[len(head) :] if key.startswith(head) else ""
+        return int(tail) if tail.isdigit() else None
+
+
+# ------------------------------------------------------------------------------------------------
+# messages
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+AgentId = Annotated[StrictInt, Field(ge=1, le=MAX_AGENTS)]
+Tick = Annotated[StrictInt, Field(ge=0, le=1 << 62)]
+Count = Annotated[StrictInt, Field(ge=0, le=1 << 62)]
+Vec2 = tuple[Finite, Finite]
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    v: Literal[1] = SCHEMA_VERSION
+
+
+class StateMsg(_Msg):
+    """world -> agent: localisation and sensing at tick ``k``."""
+
+    kind: Literal["state"] = "state"
+    id: AgentId
+    k: Tick
+    q: Vec2
+    obs: list[Vec2] = Field(default_factory=list, max_length=10_000)
+
+
+class RxMsg(_Msg):
+    """world -> agent: the pose broadcasts delivered to agent ``id`` for its tick-``k`` decision."""
+
+    kind: Literal["rx"] = "rx"
+    id: AgentId
+    k: Tick
+    poses: list[tuple[AgentId, Tick, Count, Finite, Finite]] = Field(default_factory=list, max_length=MAX_AGENTS)
+
+
+class PoseMsg(_Msg):
+    """agent -> world: the pose broadcast of agent ``id`` at tick ``k``."""
+
+    kind: Literal["pose"] = "pose"
+    id: AgentId
+    k: Tick
+    seq: Count
+    q: Vec2
+    t: Finite  # send time, seconds (sender's clock)
+
+
+class CmdMsg(_Msg):
+    """agent -> world: the command of agent ``id`` for tick ``k`` and what it received."""
+
+    kind: Literal["cmd"] = "cmd"
+    id: AgentId
+    k: Tick
+    u: Vec2
+    srm: StrictBool = False  # SRM active
+    trig: StrictBool = False  # SRM triggered at this tick
+    rx: list[tuple[AgentId, Count]] = Field(default_factory=list, max_length=MAX_AGENTS)  # (sender, seq) used
+    rej: Count = 0  # messages this agent rejected so far
+
+
+class CtlMsg(_Msg):
+    """supervisor -> all: start or stop the run."""
+
+    kind: Literal["ctl"] = "ctl"
+    cmd: Literal["start", "stop"]
+    reason: str = Field("", max_length=200)
+
+
+MESSAGE_TYPES: dict[str, type[_Msg]] = {
+    "state": StateMsg,
+    "rx": RxMsg,
+    "pose": PoseMsg,
+    "cmd": CmdMsg,
+    "ctl": CtlMsg,
+}
+
+
+class Reject(Exception):
+    """A received payload that must be dropped; ``reason`` is a short category for counters."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def encode(msg: _Msg) -> bytes:
+    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+
+
+def encode_raw(data: dict[str, Any]) -> bytes:
+    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path)."""
+    return msgpack.packb(data, use_bin_type=True)
+
+
+def unpack(payload: bytes) -> Any:
+    if len(payload) > MAX_PAYLOAD:
+        raise Reject("oversized", f"{len(payload)} bytes")
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise Reject("undecodable", type(exc).__name__) from None
+
+
+def decode(payload: bytes, expected: type[_Msg], agent_from_key: int | None = None) -> Any:
+    """Decode and validate one payload as ``expected``; raise :class:`Reject` on anything wrong."""
+    data = unpack(payload)
+    if not isinstance(data, dict):
+        raise Reject("schema", "not a map")
+    try:
+        msg = expected.model_validate(data)
+    except ValidationError as exc:
+        raise Reject("schema", exc.errors()[0]["type"]) from None
+    if agent_from_key is not None and getattr(msg, "id", None) != agent_from_key:
+        raise Reject("id_mismatch", f"key says {agent_from_key}, message says {getattr(msg, 'id', None)}")
+    return msg

@@ -1,0 +1,84 @@
+"""Zenoh session set-up: one helper builds every process's ``zenoh.Config``.
+
+Settings come from the scenario's ``[zenoh]`` section, then environment variables
+(``LICM_ZENOH_MODE``, ``LICM_ZENOH_CONNECT``, ``LICM_ZENOH_LISTEN``: comma-separated endpoints),
+then command-line flags, the last one given winning.  Multicast scouting is off unless asked for:
+processes find each other through explicit endpoints (and gossip among peers).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from dataclasses import dataclass, field, replace
+
+import zenoh
+
+ENV_MODE = "LICM_ZENOH_MODE"
+ENV_CONNECT = "LICM_ZENOH_CONNECT"
+ENV_LISTEN = "LICM_ZENOH_LISTEN"
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """How one process joins the Zenoh network."""
+
+    mode: str = "peer"  # peer | client | router
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    connect_timeout_ms: int = 10_000  # how long to wait for a router/peer that is not up yet
+    extra: tuple[tuple[str, str], ...] = field(default=())  # (json5 path, json5 value) pairs
+
+    def with_env(self, env: dict[str, str] | None = None) -> Endpoints:
+        env = os.environ if env is None else env
+        out = self
+        if env.get(ENV_MODE):
+            out = replace(out, mode=env[ENV_MODE])
+        if env.get(ENV_CONNECT):
+            out = replace(out, connect=_split(env[ENV_CONNECT]))
+        if env.get(ENV_LISTEN):
+            out = replace(out, listen=_split(env[ENV_LISTEN]))
+        return out
+
+    def to_args(self) -> list[str]:
+        """Command-line flags that recreate these endpoints in a child process."""
+        args = ["--mode", self.mode]
+        for ep in self.connect:
+            args += ["--connect", ep]
+        for ep in self.listen:
+            args += ["--listen", ep]
+        return args
+
+
+def _split(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def make_config(ep: Endpoints) -> zenoh.Config:
+    """A ``zenoh.Config`` for these endpoints (multicast scouting off unless enabled)."""
+    if ep.mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode {ep.mode!r}: use peer, client or router")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(ep.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(ep.multicast_scouting))
+    conf.insert_json5("connect/endpoints", json.dumps(list(ep.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(ep.listen)))
+    # wait for a router or peer that is not up yet instead of failing at once
+    conf.insert_json5("connect/timeout_ms", json.dumps(ep.connect_timeout_ms))
+    conf.insert_json5("connect/exit_on_failure", "true")
+    for path, value in ep.extra:
+        conf.insert_json5(path, value)
+    return conf
+
+
+def open_session(ep: Endpoints) -> zenoh.Session:
+    return zenoh.open(make_config(ep))
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (the OS picks it; runs never collide)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]

@@ -1,0 +1,355 @@
+"""``licm-swarm up``: start the world and one OS process per agent, watch them, record the run.
+
+The supervisor opens the hub session first (peer mode listening on a free loopback port, or a
+router with ``--topology router``), then starts the children with ``subprocess`` (never fork a
+process that holds a Zenoh session), waits for every liveliness token, starts the run, records
+the world's telemetry into the same run directory as ``sim`` and stops every child at the end,
+on error and on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import zenoh
+
+from licm_swarm import wire
+from licm_swarm.config import Scenario
+from licm_swarm.engine import Formation
+from licm_swarm.proc import ENV_SUPERVISED
+from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
+from licm_swarm.supervisor.results import RunWriter, default_run_dir
+from licm_swarm.world import physics
+from licm_swarm.zsession import Endpoints, free_port, open_session
+
+
+class RunAborted(Exception):
+    """The run cannot go on (a child died, startup timed out); the message says why."""
+
+
+class Interrupted(Exception):
+    """Ctrl-C or SIGTERM reached the supervisor."""
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+    agent_id: int | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+@dataclass
+class UpOptions:
+    topology: str = "peer"  # peer: gossip mesh; router: the supervisor routes, children are clients
+    host: str = "127.0.0.1"
+    startup_timeout: float = 60.0
+    plots: bool = True
+    progress: bool = True
+    run_id: str | None = None
+
+
+@dataclass
+class Watch:
+    """What the supervisor's callbacks collect; read by the main loop."""
+
+    inbox: "queue.SimpleQueue[tuple[str, bytes]]" = field(default_factory=queue.SimpleQueue)
+    tokens: set[str] = field(default_factory=set)
+    token_events: list[tuple[float, str, bool]] = field(default_factory=list)
+
+
+def spawn(name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
+    """Start ``python -m module args`` as a child whose output goes to ``log_dir/name.log``."""
+    log_path = log_dir / f"{name}.log"
+    env = {**os.environ, ENV_SUPERVISED: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+    with open(log_path, "wb") as log:
+        popen = subprocess.Popen(
+            [sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+        )
+    return Child(name, popen, log_path, agent_id)
+
+
+def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, grace: float = 1.0) -> None:
+    """Ask politely (ctl stop), then SIGTERM, then SIGKILL; returns when every child is reaped."""
+    if session is not None:
+        try:
+            session.put(keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
+        except zenoh.ZError:
+            pass
+    for sig, wait in ((None, grace), (signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        alive = [c for c in children if c.popen.poll() is None]
+        if not alive:
+            return
+        if sig is not None:
+            for c in alive:
+                try:
+                    c.popen.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+        end = time.monotonic() + wait
+        for c in alive:
+            try:
+                c.popen.wait(timeout=max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+
+
+class Supervisor:
+    """One ``up`` run. :meth:`run` returns the process exit code."""
+
+    def __init__(self, scenario: Scenario, out: Path | None, options: UpOptions, echo: Callable[[str], None] = print) -> None:
+        self.scenario = scenario
+        self.options = options
+        self.echo = echo
+        self.run_id = options.run_id or secrets.token_hex(6)
+        self.keys = wire.Keys(self.run_id)
+        self.run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
+        self.form = Formation.from_scenario(scenario)
+        self.children: list[Child] = []
+        self.watch = Watch()
+        self.rejects = 0
+        self.last_telemetry = None
+        self.first_tick_s: float | None = None
+
+    # -- callbacks -------------------------------------------------------------------------------
+    def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        def callback(sample: zenoh.Sample) -> None:
+            self.watch.inbox.put((kind, sample.payload.to_bytes()))
+
+        return callback
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        up = sample.kind == zenoh.SampleKind.PUT
+        (self.watch.tokens.add if up else self.watch.tokens.discard)(key)
+        self.watch.token_events.append((time.time(), key, up))
+        self.watch.inbox.put(("token", key.encode()))
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self) -> int:
+        n = self.form.n
+        writer = RunWriter(self.run_dir, self.scenario, mode=f"up/{self.scenario.clock.mode}")
+        log_dir = self.run_dir / "logs"
+        log_dir.mkdir(exist_ok=True)
+        port = free_port(self.options.host)
+        hub = f"tcp/{self.options.host}:{port}"
+        router = self.options.topology == "router"
+        hub_ep = Endpoints(mode="router" if router else "peer", listen=(hub,))
+        child_ep = Endpoints(mode="client" if router else "peer", connect=(hub,), listen=() if router else (f"tcp/{self.options.host}:0",))
+        links = LinkStats(n)
+        session = None
+        complete, reason, status = False, "interrupted", {}
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def interrupt(signum: int, frame: Any) -> None:
+            raise Interrupted(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, interrupt)
+        signal.signal(signal.SIGTERM, interrupt)
+        t_up = time.monotonic()
+        try:
+            session = open_session(hub_ep)
+            subs = [
+                session.declare_subscriber(self.keys.telemetry, self._on_sample("telemetry")),
+                session.declare_subscriber(self.keys.status, self._on_sample("status")),
+                session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True),
+            ]
+            scenario_path = str(self.run_dir / "scenario.json")
+            common = ["--scenario", scenario_path, "--run-id", self.run_id, *child_ep.to_args()]
+            self.children.append(spawn("world", "licm_swarm.world.node", common, log_dir))
+            for a in range(1, n + 1):
+                self.children.append(spawn(f"agent-{a}", "licm_swarm.agent.node", [*common, "--id", str(a)], log_dir, a))
+            self._write_processes()
+            writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=hub)
+            self._wait_for_tokens()
+            writer.event("all_up", 0, seconds=round(time.monotonic() - t_up, 3))
+            start = wire.encode(wire.CtlMsg(cmd="start"))
+            session.put(self.keys.ctl, start)
+            last_start = time.monotonic()
+            progress = Progress(self.echo, n, self.options.progress)
+            final_tick = None
+            while True:
+                try:
+                    kind, payload = self.watch.inbox.get(timeout=0.5)
+                except queue.Empty:
+                    self._check_children()
+                    if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
+                        session.put(self.keys.ctl, start)  # a start lost before the world listened
+                        last_start = time.monotonic()
+                    continue
+                if kind == "telemetry":
+                    try:
+                        tel = decode_telemetry(payload, n)
+                    except wire.Reject:
+                        self.rejects += 1
+                        continue
+                    if self.first_tick_s is None:
+                        self.first_tick_s = time.monotonic() - t_up
+                    if writer._rows and tel.record.tick <= writer._rows[-1].tick:
+                        self.rejects += 1  # duplicate or forged old tick
+                        continue
+                    writer.record(tel.record)
+                    links.add(tel)
+                    self.last_telemetry = tel
+                    for a in tel.late:
+                        writer.event("late", tel.record.tick, agent=a)
+                    progress.update(tel, self.form, links)
+                    if final_tick is not None and tel.record.tick >= final_tick:
+                        break
+                elif kind == "status":
+                    try:
+                        data = wire.unpack(payload)
+                    except wire.Reject:
+                        self.rejects += 1
+                        continue
+                    if not isinstance(data, dict):
+                        self.rejects += 1
+                        continue
+                    if data.get("kind") == "done":
+                        status = data
+                        final_tick = int(data.get("ticks", 0)) if isinstance(data.get("ticks"), int) else 0
+                        reason = str(data.get("reason", "unknown"))
+                        if writer._rows and writer._rows[-1].tick >= final_tick:
+                            break
+                    elif data.get("kind") == "error":
+                        raise RunAborted(f"world: {data.get('reason')}")
+                elif kind == "token":
+                    self._check_children()
+            complete = reason in ("arrived", "k_max")
+            progress.close()
+        except Interrupted as exc:
+            reason = f"interrupted ({exc})"
+            self.echo(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
+        except RunAborted as exc:
+            reason = f"aborted: {exc}"
+            self.echo(f"licm-swarm: error: {exc}")
+        except zenoh.ZError as exc:
+            reason = f"aborted: zenoh: {exc}"
+            self.echo(f"licm-swarm: error: zenoh: {exc}")
+        finally:
+            # no orphans: whatever happened, every child is stopped before we write the results
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            stop_children(self.children, session, self.keys)
+            if session is not None:
+                session.close()
+            for s, h in previous.items():
+                signal.signal(s, h)
+        in_flight = None
+        if isinstance(status.get("in_flight"), bytes) and len(status["in_flight"]) == n * n * 8:
+            in_flight = np.frombuffer(status["in_flight"], dtype="<i8").reshape(n, n)
+        links.write(self.run_dir, in_flight)
+        extra = {
+            "run_id": self.run_id,
+            "clock": self.scenario.clock.mode,
+            "topology": self.options.topology,
+            "processes": {c.name: c.pid for c in self.children},
+            "exit_codes": {c.name: c.popen.returncode for c in self.children},
+            **links.totals(in_flight),
+            "links": links.per_link(in_flight),
+            "rejected": {
+                "supervisor": self.rejects,
+                "world": status.get("world_rejects") or (self.last_telemetry.world_rejects if self.last_telemetry else 0),
+                "agents": self.last_telemetry.agent_rejects if self.last_telemetry else 0,
+            },
+            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers")},
+            "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
+        }
+        metrics = writer.close(complete, reason, extra)
+        if complete and self.options.plots:
+            from licm_swarm.supervisor import plots
+
+            plots.write_all(self.run_dir)
+        from licm_swarm.cli import _summary_line
+
+        self.echo(_summary_line(metrics) + f"  injected_loss={metrics['injected_loss']}  incidental_loss={metrics['incidental_loss']}")
+        self.echo(f"run directory: {self.run_dir}")
+        return 0 if complete else (130 if reason.startswith("interrupted") else 1)
+
+    def _write_processes(self) -> None:
+        data = {"supervisor": os.getpid(), "run_id": self.run_id,
+                "world": self.children[0].pid, "agents": {str(c.agent_id): c.pid for c in self.children[1:]}}
+        (self.run_dir / "processes.json").write_text(json.dumps(data, indent=2) + "\n")
+
+    def _expected_tokens(self) -> set[str]:
+        return {self.keys.alive_world} | {self.keys.alive_agent(a) for a in range(1, self.form.n + 1)}
+
+    def _check_children(self) -> None:
+        for c in self.children:
+            code = c.popen.poll()
+            if code is not None:
+                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-1:] if c.log_path.exists() else []
+                raise RunAborted(f"{c.name} (pid {c.pid}) exited with code {code}" + (f": {tail[0]}" if tail else ""))
+
+    def _wait_for_tokens(self) -> None:
+        expected = self._expected_tokens()
+        end = time.monotonic() + self.options.startup_timeout
+        while not expected <= self.watch.tokens:
+            self._check_children()
+            if time.monotonic() > end:
+                missing = sorted(expected - self.watch.tokens)
+                raise RunAborted(f"startup timed out after {self.options.startup_timeout:g} s; missing {missing}")
+            try:
+                self.watch.inbox.get(timeout=0.05)
+            except queue.Empty:
+                pass
+
+
+class Progress:
+    """Live view: tick, agents alive, formation error, leader distance, loss, rate."""
+
+    def __init__(self, echo: Callable[[str], None], n: int, enabled: bool) -> None:
+        self.echo = echo
+        self.enabled = enabled
+        self.tty = enabled and sys.stdout.isatty()
+        self.last = 0.0
+        self.t0 = time.monotonic()
+        self.ticks0 = 0
+        self.live = None
+        if self.tty:
+            from rich.live import Live
+
+            self.live = Live(auto_refresh=False, transient=False)
+            self.live.start()
+
+    def update(self, tel, form: Formation, links: LinkStats) -> None:  # noqa: ANN001
+        now = time.monotonic()
+        if not self.enabled or now - self.last < (0.2 if self.tty else 2.0):
+            return
+        rec = tel.record
+        err = physics.formation_errors(rec.q, form.offsets, rec.leader, rec.alive)
+        dist = float(physics.norm2(rec.q[rec.leader] - form.target))
+        totals = links.totals()
+        rate = rec.tick / (now - self.t0) if now > self.t0 else 0.0
+        line = (f"tick {rec.tick:5d}  alive {int(rec.alive.sum())}/{len(rec.alive)}  formation err {np.nanmax(err):.3f}  "
+                f"leader->target {dist:.3f}  loss injected {totals['injected_loss']} incidental {totals['incidental_loss']}  "
+                f"{rate:.0f} ticks/s")
+        self.last = now
+        if self.live is not None:
+            from rich.text import Text
+
+            self.live.update(Text(line), refresh=True)
+        else:
+            self.echo(line)
+
+    def close(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+
+
+def run_up(scenario: Scenario, out: Path | None, options: UpOptions) -> int:
+    return Supervisor(scenario, out, options).run()

@@ -1,0 +1,372 @@
+"""The world process: owns the truth, integrates motion, relays pose broadcasts through the radio.
+
+Per tick ``k`` (both clocks run the same two rounds):
+
+1. publish ``state(k)`` to every live agent: its true pose and the obstacles it senses;
+2. collect the agents' ``pose(k)`` broadcasts; the channel decides who receives each one
+   (within ``rho_com`` at tick ``k``, then loss and delay);
+3. publish ``rx(k)`` to every live agent: the broadcasts due at tick ``k``;
+4. collect the agents' ``cmd(k)``; a missing command is held from the previous tick (zero-order hold);
+5. publish telemetry for tick ``k`` and integrate ``q[k+1] = q[k] + dt sat(u[k])``.
+
+``lockstep`` waits in steps 2 and 4 until every responsive agent has answered or the deadline
+passed (an agent that missed a deadline is not waited for again until it answers in time);
+``realtime`` runs steps 1-5 at a fixed rate and never waits past its phase of the period.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from scipy.spatial import cKDTree
+
+from licm_swarm import engine, wire
+from licm_swarm.config import ConfigError, Scenario, load_json
+from licm_swarm.proc import become_supervised_child
+from licm_swarm.world import physics
+from licm_swarm.world.channel import Broadcast, Channel, TransmitResult
+from licm_swarm.zsession import Endpoints, open_session
+
+
+@dataclass
+class _Round:
+    """Messages of one kind expected for one tick."""
+
+    kind: str = ""
+    tick: int = -1
+    expected: set[int] = field(default_factory=set)
+    got: dict[int, object] = field(default_factory=dict)
+
+
+class Inbox:
+    """Thread-safe collection of the agents' answers for the round in progress.
+
+    Zenoh callbacks call :meth:`offer` (tiny: validate, store, maybe notify); the tick loop calls
+    :meth:`open` then :meth:`wait`.  Late answers for an earlier tick are counted, not used.
+    """
+
+    def __init__(self, keys: wire.Keys) -> None:
+        self.keys = keys
+        self.cond = threading.Condition()
+        self.round = _Round()
+        self.rejects: Counter[str] = Counter()
+        self.late: Counter[int] = Counter()
+        self.answered_late: set[int] = set()
+
+    def open(self, kind: str, tick: int, expected: set[int]) -> None:
+        with self.cond:
+            self.round = _Round(kind, tick, set(expected), {})
+
+    def offer(self, sample: zenoh.Sample) -> None:
+        parsed = self.keys.parse_agent_key(str(sample.key_expr))
+        if parsed is None:
+            self.rejects["bad_key"] += 1
+            return
+        agent, kind = parsed
+        expected_type = {"pose": wire.PoseMsg, "cmd": wire.CmdMsg}.get(kind)
+        if expected_type is None:
+            self.rejects["bad_key"] += 1
+            return
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), expected_type, agent_from_key=agent)
+        except wire.Reject as rej:
+            self.rejects[rej.reason] += 1
+            return
+        with self.cond:
+            r = self.round
+            if kind != r.kind or msg.k != r.tick:
+                if msg.k < r.tick or (msg.k == r.tick and kind == "pose" and r.kind == "cmd"):
+                    self.late[agent] += 1
+                    self.answered_late.add(agent)
+                else:
+                    self.rejects["wrong_tick"] += 1
+                return
+            if agent in r.got:
+                self.rejects["duplicate"] += 1
+                return
+            r.got[agent] = msg
+            if r.expected <= r.got.keys():
+                self.cond.notify_all()
+
+    def wait(self, until: float) -> dict[int, object]:
+        """Block until every expected agent answered or the monotonic time ``until``."""
+        with self.cond:
+            while not self.round.expected <= self.round.got.keys():
+                remaining = until - time.monotonic()
+                if remaining <= 0:
+                    break
+                self.cond.wait(remaining)
+            return dict(self.round.got)
+
+
+class World:
+    """One run's world; :meth:`run` blocks until the run ends and returns an exit code."""
+
+    def __init__(self, scenario: Scenario, run_id: str, endpoints: Endpoints, startup_timeout: float = 60.0) -> None:
+        self.scenario = scenario
+        self.keys = wire.Keys(run_id)
+        self.endpoints = endpoints
+        self.startup_timeout = startup_timeout
+        self.form = engine.Formation.from_scenario(scenario)
+        n = self.form.n
+        self.q = self.form.initial.copy()
+        self.heading = self.form.initial_heading.copy()
+        self.u_hold = np.zeros((n, 2))
+        self.alive = np.zeros(n, dtype=bool)  # from liveliness tokens
+        self.ever_alive = np.zeros(n, dtype=bool)
+        self.responsive = np.ones(n, dtype=bool)
+        self.srm_active = np.zeros(n, dtype=bool)
+        self.seq_seen = np.zeros(n, dtype=np.int64)  # last relayed broadcast seq per sender
+        self.channel = Channel(n, scenario.seed)
+        self.inbox = Inbox(self.keys)
+        self.started = threading.Event()
+        self.stop_requested = threading.Event()
+        self.stop_reason = ""
+        self.agent_rejects = np.zeros(n, dtype=np.int64)
+        self._alive_lock = threading.Lock()
+        self.obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
+
+    # -- callbacks (tiny) ------------------------------------------------------------------------
+    def _on_ctl(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
+        except wire.Reject as rej:
+            self.inbox.rejects[rej.reason] += 1
+            return
+        if msg.cmd == "start":
+            self.started.set()
+        elif msg.cmd == "stop":
+            self.stop_reason = msg.reason or "stopped by supervisor"
+            self.stop_requested.set()
+            with self.inbox.cond:
+                self.inbox.cond.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        agent = self.keys.parse_alive_agent(str(sample.key_expr))
+        if agent is None or not 1 <= agent <= self.form.n:
+            return
+        with self._alive_lock:
+            up = sample.kind == zenoh.SampleKind.PUT
+            self.alive[agent - 1] = up
+            if up:
+                self.ever_alive[agent - 1] = True
+        with self.inbox.cond:
+            self.inbox.cond.notify_all()
+
+    # -- sensing -------------------------------------------------------------------------------
+    def sensed_obstacles(self, q_i: np.ndarray) -> list[list[float]]:
+        """Obstacles within ``sensing_range`` of ``q_i``, in obstacle-index order."""
+        if self.obstacle_tree is None:
+            return []
+        r = self.scenario.limits.sensing_range
+        idx = sorted(self.obstacle_tree.query_ball_point(q_i, r * (1 + 1e-9)))
+        obs = self.form.obstacles
+        return [[float(obs[j, 0]), float(obs[j, 1])] for j in idx if physics.within_range(q_i[None], obs[j][None], r)[0]]
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self) -> int:
+        try:
+            session = open_session(self.endpoints)
+        except zenoh.ZError as exc:
+            print(f"licm-swarm world: cannot open Zenoh session: {exc}", file=sys.stderr)
+            return 3
+        with session:
+            subs = [
+                session.declare_subscriber(self.keys.all_agent_uplinks, self.inbox.offer),
+                session.declare_subscriber(self.keys.ctl, self._on_ctl),
+                session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_alive, history=True),
+            ]
+            self.pub_state = [session.declare_publisher(self.keys.state(i + 1)) for i in range(self.form.n)]
+            self.pub_rx = [session.declare_publisher(self.keys.rx(i + 1)) for i in range(self.form.n)]
+            self.pub_tel = session.declare_publisher(self.keys.telemetry)
+            self.pub_status = session.declare_publisher(self.keys.status)
+            # declared last: whoever sees the token also sees the subscribers above
+            token = session.liveliness().declare_token(self.keys.alive_world)
+            try:
+                code = self._run_ticks()
+            finally:
+                for s in subs:
+                    s.undeclare()
+                token.undeclare()
+        return code
+
+    def _status(self, kind: str, **fields: object) -> None:
+        self.pub_status.put(wire.encode_raw({"v": wire.SCHEMA_VERSION, "kind": kind, **fields}))
+
+    def _run_ticks(self) -> int:
+        n = self.form.n
+        deadline = time.monotonic() + self.startup_timeout
+        while not (self.started.is_set() and self.alive.all()):
+            if self.stop_requested.is_set():
+                self._status("done", reason="interrupted", ticks=0)
+                return 1
+            if time.monotonic() > deadline:
+                missing = [i + 1 for i in np.flatnonzero(~self.alive)]
+                self._status("error", reason=f"agents never came up: {missing}")
+                print(f"licm-swarm world: agents {missing} never came up", file=sys.stderr)
+                return 1
+            self._status("waiting", agents_up=int(self.alive.sum()), started=self.started.is_set())
+            time.sleep(0.02)
+        self._status("running")
+        sc = self.scenario
+        lim, clock = sc.limits, sc.clock
+        realtime = clock.mode == "realtime"
+        period = 1.0 / clock.rate_hz
+        deadline_s = clock.deadline_ms / 1000.0
+        loss = np.full((n, n), sc.channel.loss)
+        delay = np.full((n, n), sc.channel.delay, dtype=np.int64)
+        rng_jitter = np.random.default_rng([sc.seed, 0x717])
+        t_start = time.monotonic()
+        next_tick = t_start
+        tick = 0
+        reason = ""
+        overruns = 0
+        late_cmds = 0
+        while True:
+            t0 = time.monotonic()
+            alive = self.alive.copy()
+            live = {i + 1 for i in np.flatnonzero(alive)}
+            waited = {i + 1 for i in np.flatnonzero(alive & self.responsive)}
+            # 1. localisation and sensing
+            self.inbox.open("pose", tick, waited)
+            for i in np.flatnonzero(alive):
+                self.pub_state[i].put(
+                    wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": tick,
+                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": self.sensed_obstacles(self.q[i])})
+                )
+            # 2. pose broadcasts through the channel
+            poses = self.inbox.wait(t0 + (0.45 * period if realtime else deadline_s))
+            broadcasts = [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items()) if a in live]
+            # broadcasts that never reached the relay show as gaps in the sender's sequence numbers
+            uplink_gaps = np.zeros(n, dtype=np.int64)
+            for b in broadcasts:
+                uplink_gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
+                self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
+            d = delay if sc.channel.jitter == 0 else delay + rng_jitter.integers(0, sc.channel.jitter + 1, size=(n, n))
+            result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, d)
+            due = self.channel.due(tick)
+            # 3. deliveries
+            self.inbox.open("cmd", tick, waited & set(poses))
+            sent_rx: dict[int, dict[tuple[int, int], int]] = {}
+            for i in np.flatnonzero(alive):
+                items = due.get(int(i), [])
+                sent_rx[int(i)] = {(b.sender, b.seq): b.tick for b in items}
+                self.pub_rx[i].put(
+                    wire.encode_raw({"v": 1, "kind": "rx", "id": int(i) + 1, "k": tick,
+                                     "poses": [[b.sender + 1, b.tick, b.seq, b.q[0], b.q[1]] for b in items]})
+                )
+            # 4. commands (zero-order hold for the missing ones)
+            cmd_until = t0 + 0.95 * period if realtime else time.monotonic() + deadline_s
+            cmds = self.inbox.wait(cmd_until)
+            delivered = np.zeros((n, n), dtype=np.uint8)
+            age = np.full((n, n), -1, dtype=np.int32)
+            triggered = np.zeros(n, dtype=bool)
+            for a, m in cmds.items():
+                i = a - 1
+                if not alive[i]:
+                    continue
+                self.u_hold[i] = m.u
+                self.srm_active[i] = m.srm
+                triggered[i] = m.trig
+                self.agent_rejects[i] = m.rej
+                table = sent_rx.get(i, {})
+                for sender1, seq in m.rx:
+                    sent_tick = table.get((sender1 - 1, seq))
+                    if sent_tick is not None:
+                        delivered[sender1 - 1, i] += 1
+                        age[sender1 - 1, i] = tick - sent_tick
+            missing = sorted(live - set(cmds))
+            for a in missing:
+                self.responsive[a - 1] = False
+            for a in set(cmds) | (self.inbox.answered_late & live):
+                self.responsive[a - 1] = True
+            self.inbox.answered_late.clear()
+            late_cmds += len(missing)
+            u = np.where(alive[:, None], self.u_hold, 0.0)
+            self.heading = engine.update_heading(self.heading, u)
+            # 5. telemetry, then integrate
+            self.pub_tel.put(self._telemetry(tick, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
+            self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
+            tick += 1
+            if self.stop_requested.is_set():
+                reason = "interrupted"
+            elif engine.stop_reached(self.q, self.form, self.form.leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance):
+                reason = "arrived"
+            elif tick >= sc.stop.k_max:
+                reason = "k_max"
+            if reason:
+                break
+            if realtime:
+                next_tick += period
+                sleep = next_tick - time.monotonic()
+                if sleep > 0:
+                    time.sleep(sleep)
+                else:
+                    overruns += 1
+        # final pose row
+        final_u = np.zeros((n, 2))
+        self.pub_tel.put(self._telemetry(tick, final_u, self.alive.copy(), np.zeros(n, dtype=bool), None,
+                                         np.zeros((n, n), np.uint8), np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64)))
+        wall = time.monotonic() - t_start
+        sim_time = tick * lim.dt
+        self._status(
+            "done", reason=reason, ticks=tick, wall_s=wall, ticks_per_s=tick / wall if wall > 0 else None,
+            real_time_factor=(tick * period / wall) if (realtime and wall > 0) else None, overruns=overruns,
+            late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
+            in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=sim_time,
+        )
+        return 0 if reason in ("arrived", "k_max") else 1
+
+    def _telemetry(self, tick: int, u: np.ndarray, alive: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
+                   delivered: np.ndarray, age: np.ndarray, late: list[int], tick_s: float, uplink_gaps: np.ndarray) -> bytes:
+        """One tick for the supervisor: poses at tick k, applied commands, and per-link counts as (N, N) byte grids."""
+        n = self.form.n
+        empty = np.zeros((n, n), dtype=np.uint8)
+
+        def grid(a: np.ndarray | None) -> bytes:
+            return (empty if a is None else a.astype(np.uint8)).tobytes()
+
+        return wire.encode_raw({
+            "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": self.form.leader,
+            "q": self.q.astype("<f8").tobytes(), "u": np.asarray(u, "<f8").tobytes(),
+            "heading": self.heading.astype("<f8").tobytes(), "alive": alive.astype(np.uint8).tobytes(),
+            "srm": self.srm_active.astype(np.uint8).tobytes(), "trig": triggered.astype(np.uint8).tobytes(),
+            "in_range": grid(result.in_range if result else None), "sent": grid(result.sent if result else None),
+            "dropped": grid(result.dropped if result else None), "delivered": delivered.astype(np.uint8).tobytes(),
+            "age": age.astype("<i4").tobytes(), "uplink_gaps": uplink_gaps.astype("<i8").tobytes(),
+            "late": [int(a) for a in late], "tick_s": tick_s,
+            "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": int(self.agent_rejects.sum()),
+        })
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="licm-swarm world", description="The world process of one run.")
+    parser.add_argument("--scenario", required=True, type=Path, help="resolved scenario JSON")
+    parser.add_argument("--run-id", required=True)
+    parser.add_argument("--mode", default="peer")
+    parser.add_argument("--connect", action="append", default=[])
+    parser.add_argument("--listen", action="append", default=[])
+    parser.add_argument("--startup-timeout", type=float, default=60.0)
+    args = parser.parse_args(argv)
+    become_supervised_child()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        scenario = load_json(args.scenario)
+        world = World(scenario, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.startup_timeout)
+    except (ConfigError, ValueError) as exc:
+        print(f"licm-swarm world: error: {exc}", file=sys.stderr)
+        return 2
+    return world.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
