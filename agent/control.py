@@ -219,8 +219,14 @@ def stress_response(
 
 
 def saturate(u: FloatArray, v_max: float) -> FloatArray:
-    """Scale each row of ``u`` (B, 2) down to speed ``v_max`` if faster; NaN/inf become zero."""
-    u = np.where(np.isfinite(u), u, 0.0)
+    """Scale each row of ``u`` (B, 2) down to speed ``v_max`` if faster.
+
+    A row with a NaN or inf component is dropped whole (zero command: never redirected); rows
+    too large to square are first scaled by their largest component so the direction is kept.
+    """
+    u = np.where(np.isfinite(u).all(axis=1)[:, None], u, 0.0)
+    largest = np.max(np.abs(u), axis=1)
+    u = np.where((largest > 1e150)[:, None], u / np.where(largest > 0, largest, 1.0)[:, None], u)
     speed = norm2(u)
     scale = np.where(speed > v_max, v_max / np.where(speed > 0, speed, 1.0), 1.0)
     return u * scale[:, None]

@@ -137,11 +137,20 @@ def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory.")]) -> N
 
 
 def main() -> None:
+    from typer.exceptions import TyperException
+
     try:
-        app()
-    except KeyboardInterrupt:
+        code = app(standalone_mode=False)
+    except TyperException as exc:  # usage errors: bad flag, bad value, missing argument
+        if exc.format_message():  # empty when the help text was just printed
+            typer.echo(f"licm-swarm: error: {exc.format_message()} (see --help)", err=True)
+        sys.exit(exc.exit_code)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
         typer.echo("licm-swarm: interrupted", err=True)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ a frozen :class:`Scenario` it can trust.
 
 from __future__ import annotations
 
+import copy
 import json
 import tomllib
 from pathlib import Path
@@ -21,7 +22,7 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -247,7 +248,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     """Return a copy of ``data`` with every ``key.path=value`` override set."""
-    merged = json.loads(json.dumps(data))
+    merged = copy.deepcopy(data)
     for text in overrides:
         path, value = parse_override(text)
         node = merged

@@ -340,7 +340,7 @@ def _save(fig: Figure, path: Path, tight: bool = False) -> Path:
     return path
 
 
-def _square_limits(points: np.ndarray, margin: float) -> tuple[tuple[float, float], tuple[float, float]]:
+def _limits(points: np.ndarray, margin: float) -> tuple[tuple[float, float], tuple[float, float]]:
     lo = points.min(axis=0) - margin
     hi = points.max(axis=0) + margin
     return (float(lo[0]), float(hi[0])), (float(lo[1]), float(hi[1]))
@@ -501,7 +501,7 @@ def plot_paths(run: _Run, path: Path) -> Path:
         Line2D([], [], ls="", marker="*", ms=14, mfc=TARGET_COLOR, mec="black", label="target"),
     ]
     pts = np.vstack([q.reshape(-1, 2), run.form.obstacles.reshape(-1, 2), run.form.target[None, :]])
-    xlim, ylim = _square_limits(pts, max(run.rho_m, 0.8) + 0.3)
+    xlim, ylim = _limits(pts, max(run.rho_m, 0.8) + 0.3)
     ax.set_xlim(xlim)
     ax.set_ylim(ylim)
     ax.set_aspect("equal", adjustable="box")
