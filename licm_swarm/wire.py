@@ -169,12 +169,23 @@ class CtlMsg(_Msg):
     reason: str = Field("", max_length=200)
 
 
+class StatusMsg(BaseModel):
+    """world -> supervisor: lifecycle of the run; ``done`` carries the run's totals."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+    v: Literal[1]
+    kind: Literal["waiting", "running", "done", "error"]
+    reason: str = Field("", max_length=500)
+    ticks: Count = 0
+
+
 MESSAGE_TYPES: dict[str, type[_Msg]] = {
     "state": StateMsg,
     "rx": RxMsg,
     "pose": PoseMsg,
     "cmd": CmdMsg,
     "ctl": CtlMsg,
+    "status": StatusMsg,
 }
 
 

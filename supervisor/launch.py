@@ -147,7 +147,7 @@ class Supervisor:
         log_dir = self.run_dir / "logs"
         log_dir.mkdir(exist_ok=True)
         port = free_port(self.options.host)
-        hub = f"tcp/{self.options.host}:{port}"
+        hub = self.hub = f"tcp/{self.options.host}:{port}"
         router = self.options.topology == "router"
         hub_ep = Endpoints(mode="router" if router else "peer", listen=(hub,))
         child_ep = Endpoints(mode="client" if router else "peer", connect=(hub,), listen=() if router else (f"tcp/{self.options.host}:0",))
@@ -200,7 +200,7 @@ class Supervisor:
                         continue
                     if self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
-                    if writer._rows and tel.record.tick <= writer._rows[-1].tick:
+                    if writer.last_tick is not None and tel.record.tick <= writer.last_tick:
                         self.rejects += 1  # duplicate or forged old tick
                         continue
                     writer.record(tel.record)
@@ -213,21 +213,18 @@ class Supervisor:
                         break
                 elif kind == "status":
                     try:
-                        data = wire.unpack(payload)
+                        msg = wire.decode(payload, wire.StatusMsg)
                     except wire.Reject:
                         self.rejects += 1
                         continue
-                    if not isinstance(data, dict):
-                        self.rejects += 1
-                        continue
-                    if data.get("kind") == "done":
-                        status = data
-                        final_tick = int(data.get("ticks", 0)) if isinstance(data.get("ticks"), int) else 0
-                        reason = str(data.get("reason", "unknown"))
-                        if writer._rows and writer._rows[-1].tick >= final_tick:
+                    if msg.kind == "done":
+                        status = {**(msg.model_extra or {}), "reason": msg.reason, "ticks": msg.ticks}
+                        final_tick = msg.ticks
+                        reason = msg.reason or "unknown"
+                        if writer.last_tick is not None and writer.last_tick >= final_tick:
                             break
-                    elif data.get("kind") == "error":
-                        raise RunAborted(f"world: {data.get('reason')}")
+                    elif msg.kind == "error":
+                        raise RunAborted(f"world: {msg.reason}")
                 elif kind == "token":
                     self._check_children()
             complete = reason in ("arrived", "k_max")
@@ -281,7 +278,7 @@ class Supervisor:
         return 0 if complete else (130 if reason.startswith("interrupted") else 1)
 
     def _write_processes(self) -> None:
-        data = {"supervisor": os.getpid(), "run_id": self.run_id,
+        data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub,
                 "world": self.children[0].pid, "agents": {str(c.agent_id): c.pid for c in self.children[1:]}}
         (self.run_dir / "processes.json").write_text(json.dumps(data, indent=2) + "\n")
 

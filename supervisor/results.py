@@ -90,6 +90,11 @@ class RunWriter:
         self.arrival_tick: int | None = None
         self.closed = False
 
+    @property
+    def last_tick(self) -> int | None:
+        """Tick of the latest recorded row (None before the first)."""
+        return self._rows[-1].tick if self._rows else None
+
     # -- streaming -------------------------------------------------------------------------------
     def event(self, kind: str, tick: int, **fields: Any) -> None:
         record = {"tick": int(tick), "wall": round(time.time() - self._t0, 6), "kind": kind, **fields}
