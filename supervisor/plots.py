@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -462,7 +463,7 @@ def _zoom_region(run: _Run) -> tuple[int, np.ndarray] | None:
     if row is None:
         return None
     agent = int(np.argmin(dist[row]))
-    _, j = cKDTree(obs).query(run.traj.q[row, agent])
+    _, j = run.obstacle_tree.query(run.traj.q[row, agent])
     return row, obs[int(j)]
 
 
@@ -556,7 +557,9 @@ def plot_scenes(run: _Run, path: Path) -> Path:
     scenes = choose_scenes(traj.q, traj.leader, traj.alive, form.obstacles, run.rho_m, arrived=arrived)
     # one window size for all panels (comparable scale): the widest formation plus the action range
     live_q = np.where(traj.alive[..., None], traj.q, np.nan)
-    spread = np.nanmax(np.abs(live_q - np.nanmean(live_q, axis=1, keepdims=True)))
+    with warnings.catch_warnings():  # rows where every agent is dead are all-NaN: fine here
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spread = np.nanmax(np.abs(live_q - np.nanmean(live_q, axis=1, keepdims=True)))
     half = float(np.nan_to_num(spread, nan=1.0)) + run.rho_m + 1.0
     fig = Figure(figsize=(9.6, 9.6), layout="constrained")
     axes = fig.subplots(2, 2)
