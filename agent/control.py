@@ -45,6 +45,9 @@ class LawParams:
     srm_min_goal_force: float = 1e-3
     srm_window: int = 3
     srm_hold: int = 15
+    srm_stall_window: int = 20
+    srm_stall_distance: float = 0.05
+    srm_stall_goal_force: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("epsilon", "gamma", "rho_m", "rho_a", "v_max"):
@@ -55,8 +58,10 @@ class LawParams:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.srm_magnitude < 1:
             raise ValueError(f"srm_magnitude must be in (0, 1), got {self.srm_magnitude}")
-        if self.srm_window < 1 or self.srm_hold < 1:
-            raise ValueError("srm_window and srm_hold must be >= 1")
+        if self.srm_window < 1 or self.srm_hold < 1 or self.srm_stall_window < 1:
+            raise ValueError("srm_window, srm_hold and srm_stall_window must be >= 1")
+        if not (self.srm_stall_distance >= 0 and self.srm_stall_goal_force >= 0):
+            raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
 
     @classmethod
     def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here
@@ -64,7 +69,7 @@ class LawParams:
         return cls(
             epsilon=g.epsilon,
             gamma=g.gamma,
-            kappa=g.kappa_value,
+            kappa=g.kappa,
             mu=g.mu,
             k_r=g.k_r,
             rho_m=g.rho_m,
@@ -76,6 +81,9 @@ class LawParams:
             srm_min_goal_force=s.min_goal_force,
             srm_window=s.window,
             srm_hold=s.hold,
+            srm_stall_window=s.stall_window,
+            srm_stall_distance=s.stall_distance,
+            srm_stall_goal_force=s.stall_goal_force,
         )
 
 
@@ -156,21 +164,28 @@ def repulsion(n: int, owner: np.ndarray, q_self: FloatArray, q_source: FloatArra
 class SrmState:
     """Per-agent memory of the stress response mechanism (all arrays of length B).
 
-    stuck: consecutive ticks the local-minimum condition has held.
+    stuck: consecutive ticks the force condition (resultant ~ 0) has held.
     hold: ticks of Gamma left (> 0 means SRM active).
     direction: (B, 2) unit direction of Gamma chosen when it triggered.
+    anchor: (B, 2) position at the start of the current progress window; age: ticks since then.
+    repelled: (B,) whether repulsion acted at any tick of the current progress window.
     """
 
     stuck: np.ndarray
     hold: np.ndarray
     direction: FloatArray
+    anchor: FloatArray
+    age: np.ndarray
+    repelled: np.ndarray
 
     @classmethod
-    def initial(cls, n: int) -> SrmState:
-        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)))
+    def initial(cls, n: int, q: FloatArray | None = None) -> SrmState:
+        anchor = np.zeros((n, 2)) if q is None else np.array(q, dtype=float)
+        age = np.full(n, -1 if q is None else 0, dtype=np.int64)  # -1: anchor not set yet
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)), anchor, age, np.zeros(n, dtype=bool))
 
     def take(self, index: np.ndarray) -> SrmState:
-        return SrmState(self.stuck[index], self.hold[index], self.direction[index])
+        return SrmState(self.stuck[index], self.hold[index], self.direction[index], self.anchor[index], self.age[index], self.repelled[index])
 
 
 def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) -> np.ndarray:
@@ -188,13 +203,20 @@ def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) ->
 
 
 def stress_response(
-    goal: FloatArray, repulsive: FloatArray, state: SrmState, params: LawParams
+    q: FloatArray, goal: FloatArray, repulsive: FloatArray, state: SrmState, params: LawParams
 ) -> tuple[FloatArray, SrmState, np.ndarray]:
     """SRM, eq. (9): Gamma while a local minimum persists, with hysteresis.
 
-    The condition must hold ``srm_window`` ticks in a row to trigger; Gamma then stays on for
-    ``srm_hold`` ticks in a fixed direction - the goal force turned +90 degrees, which breaks
-    the symmetry of a collinear attraction/repulsion pair.
+    Two detectors, either triggers:
+
+    - force: the LMP condition (:func:`local_minimum`) holds ``srm_window`` ticks in a row;
+    - stall: over a window of ``srm_stall_window`` ticks the agent moved less than
+      ``srm_stall_distance`` (net) while repulsion acted and the goal force stayed above
+      ``srm_stall_goal_force`` - this catches the period-2 oscillation that a discrete-time APF
+      falls into in front of an obstacle, where the resultant never gets small.
+
+    Gamma then stays on for ``srm_hold`` ticks in a fixed direction - the goal force turned +90
+    degrees, which breaks the symmetry of a collinear attraction/repulsion pair.
 
     Returns
     -------
@@ -205,17 +227,32 @@ def stress_response(
     n = len(goal)
     if not params.srm_enabled:
         return np.zeros((n, 2)), state, np.zeros(n, dtype=bool)
-    stuck = np.where(local_minimum(goal, repulsive, params), state.stuck + 1, 0)
-    hold = np.maximum(state.hold - 1, 0)
-    triggered = (stuck >= params.srm_window) & (hold == 0)
     goal_norm = norm2(goal)
+    stuck = np.where(local_minimum(goal, repulsive, params), state.stuck + 1, 0)
+    # progress window
+    fresh = state.age < 0
+    anchor = np.where(fresh[:, None], q, state.anchor)
+    age = np.where(fresh, 0, state.age + 1)
+    repelled = np.where(fresh, False, state.repelled) | (norm2(repulsive) > 0.0)
+    window_end = age >= params.srm_stall_window
+    stalled = (
+        window_end
+        & repelled
+        & (goal_norm > params.srm_stall_goal_force)
+        & (norm2(q - anchor) < params.srm_stall_distance)
+    )
+    anchor = np.where(window_end[:, None], q, anchor)
+    age = np.where(window_end, 0, age)
+    repelled = np.where(window_end, False, repelled)
+    hold = np.maximum(state.hold - 1, 0)
+    triggered = ((stuck >= params.srm_window) | stalled) & (hold == 0)
     perpendicular = np.stack([-goal[:, 1], goal[:, 0]], axis=1) / np.where(goal_norm > 0, goal_norm, 1.0)[:, None]
     direction = np.where(triggered[:, None], perpendicular, state.direction)
     hold = np.where(triggered, params.srm_hold, hold)
     stuck = np.where(triggered, 0, stuck)
     active = hold > 0
     gamma = np.where(active[:, None], params.srm_magnitude * direction, 0.0)
-    return gamma, SrmState(stuck, hold, direction), triggered
+    return gamma, SrmState(stuck, hold, direction, anchor, age, repelled), triggered
 
 
 def saturate(u: FloatArray, v_max: float) -> FloatArray:
@@ -285,6 +322,6 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
     leader = inputs.is_leader[:, None]
     goal = np.where(leader, attraction(q, inputs.target, params.gamma) + params.kappa * c, params.epsilon * c)
     repulsive = params.mu * f
-    gamma, srm, triggered = stress_response(goal, repulsive, state, params)
+    gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
     u = saturate(goal + repulsive + gamma, params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive)

@@ -44,7 +44,8 @@ class AgentBrain:
         self.params = LawParams.from_scenario(scenario)
         self.stale_after = scenario.channel.stale_after
         self.neighbours = form.neighbours[self.i]
-        self.is_leader = np.array([self.i == form.leader])
+        self.failover = scenario.agents.failover
+        self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
         self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
         self.srm = SrmState.initial(1)
         self.tick = -1
@@ -52,6 +53,21 @@ class AgentBrain:
         self.obs = np.zeros((0, 2))
         self.seq = 0
         self.rejects: Counter[str] = Counter()
+
+    def leader(self) -> int:
+        """Who leads, from what this agent learnt over the network: the configured leader while it
+        lives; with failover, else the live agent with the highest id (every agent applies the
+        same rule to the same liveliness events, so they agree)."""
+        if not self.failover or self.form.leader not in self.dead:
+            return self.form.leader
+        return max(j for j in range(self.form.n) if j not in self.dead or j == self.i)
+
+    def on_membership(self, agent_id: int, up: bool) -> None:
+        j = agent_id - 1
+        if 0 <= j < self.form.n and j != self.i:
+            (self.dead.discard if up else self.dead.add)(j)
+            if not up:
+                self.table.pop(j, None)  # its messages stopped: drop it now, not after stale_after
 
     def on_state(self, msg: wire.StateMsg) -> dict | None:
         """New tick: remember pose and sensed obstacles, return the pose broadcast to publish."""
@@ -92,7 +108,7 @@ class AgentBrain:
         nbr_idx = np.array(nbr, dtype=np.int64)
         return ControlInputs(
             q=self.q,
-            is_leader=self.is_leader,
+            is_leader=np.array([self.leader() == self.i]),
             target=self.form.target,
             nbr_owner=np.zeros(len(nbr), dtype=np.int64),
             nbr_q=np.array([fresh[j][2] for j in nbr], dtype=float).reshape(-1, 2),
@@ -107,8 +123,9 @@ class AgentBrain:
 class AgentNode:
     """The process shell around :class:`AgentBrain`: Zenoh session, token, callbacks, shutdown."""
 
-    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints) -> None:
+    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False) -> None:
         self.brain = AgentBrain(scenario, agent_id)
+        self.rejoin = rejoin
         self.keys = wire.Keys(run_id)
         self.endpoints = endpoints
         self.stop = threading.Event()
@@ -142,6 +159,11 @@ class AgentNode:
         if msg.cmd == "stop":
             self.stop.set()
 
+    def _on_agent_alive(self, sample: zenoh.Sample) -> None:
+        agent = self.keys.parse_alive_agent(str(sample.key_expr))
+        if agent is not None:
+            self.brain.on_membership(agent, sample.kind == zenoh.SampleKind.PUT)
+
     def _on_world_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             self.world_seen = True
@@ -161,7 +183,19 @@ class AgentNode:
                 session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
                 session.declare_subscriber(self.keys.ctl, self._on_ctl),
                 session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),
+                session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_agent_alive),
             ]
+            if self.rejoin:
+                # a restarted agent learns who is still there: everyone without a token is dead
+                live = set()
+                for reply in session.liveliness().get(self.keys.alive_agents, timeout=2.0):
+                    if reply.ok is not None:
+                        a = self.keys.parse_alive_agent(str(reply.ok.key_expr))
+                        if a is not None:
+                            live.add(a)
+                for a in range(1, self.brain.form.n + 1):
+                    if a not in live:
+                        self.brain.on_membership(a, False)
             # declared last: whoever sees the token also sees the subscribers above
             token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
             try:
@@ -182,11 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", default="peer")
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--listen", action="append", default=[])
+    parser.add_argument("--rejoin", action="store_true", help="restarted after a crash: learn who is alive first")
     args = parser.parse_args(argv)
     become_supervised_child()
     try:
         scenario = load_json(args.scenario)
-        node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)))
+        node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.rejoin)
     except (ConfigError, ValueError) as exc:
         print(f"licm-swarm agent: error: {exc}", file=sys.stderr)
         return 2

@@ -51,6 +51,10 @@ class AgentsConfig(_Section):
     leader: int | None = Field(
         default=None, ge=1, description="1-based id of the leader; default N (the paper's choice)."
     )
+    failover: bool = Field(
+        True,
+        description="When the leader dies, the live agent with the highest id takes its role (beyond the paper).",
+    )
 
     @model_validator(mode="after")
     def _check_shapes(self) -> AgentsConfig:
@@ -117,17 +121,17 @@ class GainsConfig(_Section):
 
     epsilon: float = Field(0.2, gt=0, le=10, description="Follower consensus gain (eq. 12, 16).")
     gamma: float = Field(0.1, gt=0, le=10, description="Leader attraction gain toward the target (eq. 5, 13).")
-    kappa: float | None = Field(
-        None, ge=0, le=10, description="Leader coupling to its neighbours (eq. 13); default epsilon."
+    kappa: float = Field(
+        0.05,
+        ge=0,
+        le=10,
+        description="Leader coupling to its neighbours (eq. 13). Below epsilon so that a formation member that "
+        "cannot reach its slot (e.g. next to a dead body) slows the leader without holding it off the target.",
     )
     mu: float = Field(0.02, ge=0, le=10, description="Weight of the repulsive force (eq. 15, 16).")
     k_r: float = Field(1.0, ge=0, le=100, description="Repulsion gain (eq. 7).")
     rho_m: float = Field(1.0, gt=0, le=100, description="Obstacle action distance (eq. 7).")
     rho_a: float = Field(0.6, gt=0, le=100, description="Action distance of another agent's repulsion.")
-
-    @property
-    def kappa_value(self) -> float:
-        return self.epsilon if self.kappa is None else self.kappa
 
 
 class SrmConfig(_Section):
@@ -143,6 +147,13 @@ class SrmConfig(_Section):
     )
     window: int = Field(3, ge=1, le=1000, description="Ticks the LMP condition must hold to trigger.")
     hold: int = Field(15, ge=1, le=10_000, description="Ticks Gamma stays on after a trigger (hysteresis).")
+    stall_window: int = Field(20, ge=1, le=10_000, description="Ticks over which progress is measured.")
+    stall_distance: float = Field(
+        0.05, ge=0, le=1e6, description="Net motion below this over stall_window, under repulsion, is a stall."
+    )
+    stall_goal_force: float = Field(
+        0.05, ge=0, le=1e6, description="A stall counts only while the goal force exceeds this (far from the goal)."
+    )
 
 
 class LimitsConfig(_Section):
@@ -194,6 +205,47 @@ class ZenohConfig(_Section):
     multicast_scouting: bool = Field(False, description="Zenoh multicast scouting (off: loopback only).")
 
 
+class FaultConfig(_Section):
+    """One scheduled fault (``[[faults]]``); ticks are the world's ticks, ids 1-based.
+
+    Channel faults (delay, loss, burst, partition) act on the links for ``start <= tick < end``;
+    process faults (crash, freeze) hit the target's OS process at ``start``.
+    """
+
+    kind: Literal["delay", "loss", "burst", "partition", "crash", "freeze"] = Field(description="What goes wrong.")
+    start: int = Field(0, ge=0, description="First tick of the fault.")
+    end: int | None = Field(None, ge=1, description="First tick after it (channel faults, freeze); default: to the end.")
+    links: list[tuple[int, int]] | None = Field(
+        None, description="Directed links [sender, receiver] it acts on (delay, loss, burst); default all."
+    )
+    agents: list[int] = Field(default_factory=list, description="partition: the ids cut off from the rest.")
+    target: str | None = Field(None, description="crash / freeze: an agent id, or 'leader' (the leader at that tick).")
+    ticks: int = Field(0, ge=0, le=10_000, description="delay: extra delay in ticks.")
+    jitter: int = Field(0, ge=0, le=10_000, description="delay: extra uniform 0..jitter ticks.")
+    ms: float = Field(0.0, ge=0, le=600_000, description="delay in milliseconds (realtime clock; rounded up to ticks).")
+    jitter_ms: float = Field(0.0, ge=0, le=600_000, description="jitter in milliseconds (realtime clock).")
+    p: float = Field(0.0, ge=0, le=1, description="loss: Bernoulli drop probability.")
+    p_good_bad: float = Field(0.05, ge=0, le=1, description="burst: P(good -> bad) per tick (Gilbert-Elliott).")
+    p_bad_good: float = Field(0.3, ge=0, le=1, description="burst: P(bad -> good) per tick.")
+    loss_good: float = Field(0.0, ge=0, le=1, description="burst: loss probability in the good state.")
+    loss_bad: float = Field(1.0, ge=0, le=1, description="burst: loss probability in the bad state.")
+    restart_after: int | None = Field(None, ge=1, description="crash: restart the process this many ticks later.")
+    duration_s: float | None = Field(None, gt=0, le=3600, description="freeze: resume (SIGCONT) after this many seconds.")
+
+    @model_validator(mode="after")
+    def _check(self) -> FaultConfig:
+        if self.end is not None and self.end <= self.start:
+            raise ValueError(f"end ({self.end}) must be after start ({self.start})")
+        if self.kind in ("crash", "freeze"):
+            if self.target is None or not (self.target == "leader" or self.target.isdigit()):
+                raise ValueError(f"{self.kind} needs target = an agent id or 'leader', got {self.target!r}")
+            if self.kind == "freeze" and self.duration_s is None and self.end is None:
+                raise ValueError("freeze needs duration_s (seconds) or end (tick)")
+        if self.kind == "partition" and not self.agents:
+            raise ValueError("partition needs agents = [ids cut off from the rest]")
+        return self
+
+
 class Scenario(_Section):
     """A whole run: what the world, the agents and the supervisor share."""
 
@@ -208,6 +260,19 @@ class Scenario(_Section):
     channel: ChannelConfig = ChannelConfig()
     clock: ClockConfig = ClockConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    faults: list[FaultConfig] = Field(default_factory=list, description="Fault schedule ([[faults]] tables).")
+
+    @model_validator(mode="after")
+    def _check_ids(self) -> Scenario:
+        n = self.agents.n
+        for f in self.faults:
+            ids = list(f.agents) + [i for pair in f.links or [] for i in pair]
+            if f.target is not None and f.target.isdigit():
+                ids.append(int(f.target))
+            bad = [i for i in ids if not 1 <= i <= n]
+            if bad:
+                raise ValueError(f"faults: agent ids {bad} are not in 1..{n}")
+        return self
 
     @property
     def n(self) -> int:

@@ -9,6 +9,7 @@ agents; :func:`resolve` turns a ``--shape``/``--config``/``--set`` triple into a
 
 from __future__ import annotations
 
+import json
 import math
 from importlib import resources
 from pathlib import Path
@@ -167,7 +168,15 @@ def resolve(
     if config is not None and shape is not None:
         raise ConfigError("give --shape or --config, not both")
     if config is not None:
-        data = read_toml(config)
+        if config.suffix == ".json":  # a resolved scenario, e.g. a run directory's scenario.json
+            try:
+                data = json.loads(config.read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise ConfigError(f"{config}: no such file") from None
+            except (OSError, ValueError) as exc:
+                raise ConfigError(f"{config}: cannot read JSON: {exc}") from None
+        else:
+            data = read_toml(config)
         source = str(config)
     else:
         shape = shape or "triangle"

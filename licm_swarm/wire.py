@@ -174,7 +174,7 @@ class StatusMsg(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="allow")
     v: Literal[1]
-    kind: Literal["waiting", "running", "done", "error"]
+    kind: Literal["waiting", "running", "done", "error", "agent_down", "agent_up"]
     reason: str = Field("", max_length=500)
     ticks: Count = 0
 

@@ -52,6 +52,32 @@ class Endpoints:
         return args
 
 
+def role_endpoints(
+    zenoh_config,  # noqa: ANN001 - licm_swarm.config.ZenohConfig
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    wait_s: float | None = None,
+    env: dict[str, str] | None = None,
+) -> Endpoints:
+    """Endpoints of a role process: the scenario's [zenoh] section, then the environment, then flags."""
+    ep = Endpoints(
+        mode=zenoh_config.mode,
+        connect=tuple(zenoh_config.connect),
+        listen=tuple(zenoh_config.listen),
+        multicast_scouting=zenoh_config.multicast_scouting,
+    ).with_env(env)
+    if mode:
+        ep = replace(ep, mode=mode)
+    if connect:
+        ep = replace(ep, connect=tuple(connect))
+    if listen:
+        ep = replace(ep, listen=tuple(listen))
+    if wait_s is not None:
+        ep = replace(ep, connect_timeout_ms=int(wait_s * 1000))
+    return ep
+
+
 def _split(text: str) -> tuple[str, ...]:
     return tuple(p.strip() for p in text.split(",") if p.strip())
 

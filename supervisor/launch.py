@@ -1,9 +1,11 @@
-"""``licm-swarm up``: start the world and one OS process per agent, watch them, record the run.
+"""``licm-swarm up`` and ``licm-swarm supervise``: run and record one emulation.
 
-The supervisor opens the hub session first (peer mode listening on a free loopback port, or a
-router with ``--topology router``), then starts the children with ``subprocess`` (never fork a
-process that holds a Zenoh session), waits for every liveliness token, starts the run, records
-the world's telemetry into the same run directory as ``sim`` and stops every child at the end,
+``up`` opens the hub session first (peer mode listening on a free loopback port, or a router
+with ``--topology router``), then starts the world and one OS process per agent with
+``subprocess`` (never fork a process that holds a Zenoh session).  ``supervise`` launches
+nothing: it joins an existing Zenoh network (roles started elsewhere, e.g. containers).  Both
+wait for every liveliness token, start the run, record the world's telemetry into the same run
+directory as ``sim``, carry out process faults, and stop every child they started at the end,
 on error and on Ctrl-C.
 """
 
@@ -28,10 +30,18 @@ from licm_swarm import wire
 from licm_swarm.config import Scenario
 from licm_swarm.engine import Formation
 from licm_swarm.proc import ENV_SUPERVISED
+from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, free_port, open_session
+
+COMPLETE_REASONS = ("arrived", "k_max")
+
+
+def is_complete(reason: str) -> bool:
+    """The run ended by its own rules (arrival, k_max, a lost leader without failover)."""
+    return reason in COMPLETE_REASONS or reason.startswith("leader lost")
 
 
 class RunAborted(Exception):
@@ -48,6 +58,7 @@ class Child:
     popen: subprocess.Popen
     log_path: Path
     agent_id: int | None = None
+    expected_exit: bool = False  # killed on purpose by a fault
 
     @property
     def pid(self) -> int:
@@ -62,6 +73,7 @@ class UpOptions:
     plots: bool = True
     progress: bool = True
     run_id: str | None = None
+    attach: Endpoints | None = None  # supervise: join this network, launch nothing
 
 
 @dataclass
@@ -70,14 +82,13 @@ class Watch:
 
     inbox: "queue.SimpleQueue[tuple[str, bytes]]" = field(default_factory=queue.SimpleQueue)
     tokens: set[str] = field(default_factory=set)
-    token_events: list[tuple[float, str, bool]] = field(default_factory=list)
 
 
 def spawn(name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
     """Start ``python -m module args`` as a child whose output goes to ``log_dir/name.log``."""
     log_path = log_dir / f"{name}.log"
     env = {**os.environ, ENV_SUPERVISED: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
-    with open(log_path, "wb") as log:
+    with open(log_path, "ab") as log:
         popen = subprocess.Popen(
             [sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
         )
@@ -86,6 +97,12 @@ def spawn(name: str, module: str, args: list[str], log_dir: Path, agent_id: int 
 
 def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, grace: float = 1.0) -> None:
     """Ask politely (ctl stop), then SIGTERM, then SIGKILL; returns when every child is reaped."""
+    for c in children:
+        if c.popen.poll() is None:
+            try:
+                c.popen.send_signal(signal.SIGCONT)  # a frozen child cannot hear the rest
+            except ProcessLookupError:
+                pass
     if session is not None:
         try:
             session.put(keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
@@ -110,7 +127,7 @@ def stop_children(children: list[Child], session: zenoh.Session | None, keys: wi
 
 
 class Supervisor:
-    """One ``up`` run. :meth:`run` returns the process exit code."""
+    """One run. :meth:`run` returns the process exit code."""
 
     def __init__(self, scenario: Scenario, out: Path | None, options: UpOptions, echo: Callable[[str], None] = print) -> None:
         self.scenario = scenario
@@ -121,12 +138,18 @@ class Supervisor:
         self.run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
         self.form = Formation.from_scenario(scenario)
         self.children: list[Child] = []
+        self.agents: dict[int, Child] = {}
         self.watch = Watch()
         self.rejects = 0
         self.last_telemetry = None
         self.first_tick_s: float | None = None
+        self.hub = ""
+        self.child_args: list[str] = []
+        self.writer: RunWriter | None = None
+        self.detections: list[dict[str, Any]] = []
+        self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
 
-    # -- callbacks -------------------------------------------------------------------------------
+    # -- callbacks (tiny: they only queue) ---------------------------------------------------------
     def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
             self.watch.inbox.put((kind, sample.payload.to_bytes()))
@@ -136,24 +159,63 @@ class Supervisor:
     def _on_token(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         up = sample.kind == zenoh.SampleKind.PUT
+        now = time.time()
         (self.watch.tokens.add if up else self.watch.tokens.discard)(key)
-        self.watch.token_events.append((time.time(), key, up))
-        self.watch.inbox.put(("token", key.encode()))
+        self.watch.inbox.put(("token", json.dumps({"key": key, "up": up, "wall": now}).encode()))
 
-    # -- the run ---------------------------------------------------------------------------------
-    def run(self) -> int:
-        n = self.form.n
-        writer = RunWriter(self.run_dir, self.scenario, mode=f"up/{self.scenario.clock.mode}")
+    # -- process faults ----------------------------------------------------------------------------
+    def _log(self, kind: str, tick: int, **fields: Any) -> None:
+        if self.writer is not None:
+            self.writer.event(kind, tick, **fields)
+
+    def _signal_agent(self, agent: int, sig: int) -> bool:
+        child = self.agents.get(agent)
+        if child is None or child.popen.poll() is not None:
+            return False
+        if sig == signal.SIGKILL:
+            child.expected_exit = True
+        child.popen.send_signal(sig)
+        if sig == signal.SIGKILL:
+            child.popen.wait(timeout=5)
+        return True
+
+    def _restart_agent(self, agent: int) -> None:
+        old = self.agents[agent]
+        child = spawn(old.name, "licm_swarm.agent.node", [*self.child_args, "--id", str(agent), "--rejoin"], old.log_path.parent, agent)
+        self.children.append(child)
+        self.agents[agent] = child
+        self._write_processes()
+
+    # -- the run -----------------------------------------------------------------------------------
+    def _open_network(self) -> tuple[zenoh.Session, Endpoints]:
+        """The supervisor's session, and the endpoints its children use."""
+        if self.options.attach is not None:
+            self.hub = ",".join(self.options.attach.connect)
+            return open_session(self.options.attach), self.options.attach
+        host = self.options.host
+        self.hub = f"tcp/{host}:{free_port(host)}"
+        router = self.options.topology == "router"
+        hub_ep = Endpoints(mode="router" if router else "peer", listen=(self.hub,))
+        child_ep = Endpoints(mode="client" if router else "peer", connect=(self.hub,), listen=() if router else (f"tcp/{host}:0",))
+        return open_session(hub_ep), child_ep
+
+    def _launch(self, child_ep: Endpoints) -> None:
         log_dir = self.run_dir / "logs"
         log_dir.mkdir(exist_ok=True)
-        port = free_port(self.options.host)
-        hub = self.hub = f"tcp/{self.options.host}:{port}"
-        router = self.options.topology == "router"
-        hub_ep = Endpoints(mode="router" if router else "peer", listen=(hub,))
-        child_ep = Endpoints(mode="client" if router else "peer", connect=(hub,), listen=() if router else (f"tcp/{self.options.host}:0",))
+        self.child_args = ["--scenario", str(self.run_dir / "scenario.json"), "--run-id", self.run_id, *child_ep.to_args()]
+        self.children.append(spawn("world", "licm_swarm.world.node", self.child_args, log_dir))
+        for a in range(1, self.form.n + 1):
+            child = spawn(f"agent-{a}", "licm_swarm.agent.node", [*self.child_args, "--id", str(a)], log_dir, a)
+            self.children.append(child)
+            self.agents[a] = child
+        self._write_processes()
+
+    def run(self) -> int:
+        n = self.form.n
+        writer = self.writer = RunWriter(self.run_dir, self.scenario, mode=f"up/{self.scenario.clock.mode}")
         links = LinkStats(n)
         session = None
-        complete, reason, status = False, "interrupted", {}
+        reason, status = "interrupted", {}
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
         def interrupt(signum: int, frame: Any) -> None:
@@ -163,72 +225,20 @@ class Supervisor:
         signal.signal(signal.SIGTERM, interrupt)
         t_up = time.monotonic()
         try:
-            session = open_session(hub_ep)
+            session, child_ep = self._open_network()
             subs = [
                 session.declare_subscriber(self.keys.telemetry, self._on_sample("telemetry")),
                 session.declare_subscriber(self.keys.status, self._on_sample("status")),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True),
             ]
-            scenario_path = str(self.run_dir / "scenario.json")
-            common = ["--scenario", scenario_path, "--run-id", self.run_id, *child_ep.to_args()]
-            self.children.append(spawn("world", "licm_swarm.world.node", common, log_dir))
-            for a in range(1, n + 1):
-                self.children.append(spawn(f"agent-{a}", "licm_swarm.agent.node", [*common, "--id", str(a)], log_dir, a))
-            self._write_processes()
-            writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=hub)
+            if self.options.attach is None:
+                self._launch(child_ep)
+                writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=self.hub)
+            else:
+                self._write_processes()
             self._wait_for_tokens()
             writer.event("all_up", 0, seconds=round(time.monotonic() - t_up, 3))
-            start = wire.encode(wire.CtlMsg(cmd="start"))
-            session.put(self.keys.ctl, start)
-            last_start = time.monotonic()
-            progress = Progress(self.echo, n, self.options.progress)
-            final_tick = None
-            while True:
-                try:
-                    kind, payload = self.watch.inbox.get(timeout=0.5)
-                except queue.Empty:
-                    self._check_children()
-                    if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
-                        session.put(self.keys.ctl, start)  # a start lost before the world listened
-                        last_start = time.monotonic()
-                    continue
-                if kind == "telemetry":
-                    try:
-                        tel = decode_telemetry(payload, n)
-                    except wire.Reject:
-                        self.rejects += 1
-                        continue
-                    if self.first_tick_s is None:
-                        self.first_tick_s = time.monotonic() - t_up
-                    if writer.last_tick is not None and tel.record.tick <= writer.last_tick:
-                        self.rejects += 1  # duplicate or forged old tick
-                        continue
-                    writer.record(tel.record)
-                    links.add(tel)
-                    self.last_telemetry = tel
-                    for a in tel.late:
-                        writer.event("late", tel.record.tick, agent=a)
-                    progress.update(tel, self.form, links)
-                    if final_tick is not None and tel.record.tick >= final_tick:
-                        break
-                elif kind == "status":
-                    try:
-                        msg = wire.decode(payload, wire.StatusMsg)
-                    except wire.Reject:
-                        self.rejects += 1
-                        continue
-                    if msg.kind == "done":
-                        status = {**(msg.model_extra or {}), "reason": msg.reason, "ticks": msg.ticks}
-                        final_tick = msg.ticks
-                        reason = msg.reason or "unknown"
-                        if writer.last_tick is not None and writer.last_tick >= final_tick:
-                            break
-                    elif msg.kind == "error":
-                        raise RunAborted(f"world: {msg.reason}")
-                elif kind == "token":
-                    self._check_children()
-            complete = reason in ("arrived", "k_max")
-            progress.close()
+            reason, status = self._record(session, writer, links, t_up)
         except Interrupted as exc:
             reason = f"interrupted ({exc})"
             self.echo(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
@@ -241,21 +251,112 @@ class Supervisor:
         finally:
             # no orphans: whatever happened, every child is stopped before we write the results
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+            self.faults.resume_all()
             stop_children(self.children, session, self.keys)
             if session is not None:
                 session.close()
             for s, h in previous.items():
                 signal.signal(s, h)
+        return self._finish(writer, links, reason, status)
+
+    def _record(self, session: zenoh.Session, writer: RunWriter, links: LinkStats, t_up: float) -> tuple[str, dict]:
+        """Start the run and record telemetry until the world says it is done."""
+        n = self.form.n
+        start = wire.encode(wire.CtlMsg(cmd="start"))
+        session.put(self.keys.ctl, start)
+        last_start = time.monotonic()
+        progress = Progress(self.echo, n, self.options.progress)
+        final_tick, reason, status = None, "unknown", {}
+        world_gone_at = None
+        try:
+            while True:
+                if world_gone_at is not None and time.monotonic() - world_gone_at > 2.0:
+                    raise RunAborted("the world's liveliness token went away")
+                self.faults.poll(writer.last_tick)
+                try:
+                    kind, payload = self.watch.inbox.get(timeout=0.1)
+                except queue.Empty:
+                    self._check_children()
+                    if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
+                        session.put(self.keys.ctl, start)  # a start lost before the world listened
+                        last_start = time.monotonic()
+                    continue
+                if kind == "telemetry":
+                    try:
+                        tel = decode_telemetry(payload, n)
+                    except wire.Reject:
+                        self.rejects += 1
+                        continue
+                    if writer.last_tick is not None and tel.record.tick <= writer.last_tick:
+                        self.rejects += 1  # duplicate or forged old tick
+                        continue
+                    if self.first_tick_s is None:
+                        self.first_tick_s = time.monotonic() - t_up
+                    writer.record(tel.record)
+                    links.add(tel)
+                    self.last_telemetry = tel
+                    for a in tel.late:
+                        writer.event("late", tel.record.tick, agent=a)
+                    progress.update(tel, self.form, links)
+                    self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
+                    if final_tick is not None and tel.record.tick >= final_tick:
+                        break
+                elif kind == "status":
+                    try:
+                        msg = wire.decode(payload, wire.StatusMsg)
+                    except wire.Reject:
+                        self.rejects += 1
+                        continue
+                    extra = msg.model_extra or {}
+                    if msg.kind == "done":
+                        status = {**extra, "reason": msg.reason, "ticks": msg.ticks}
+                        final_tick, reason = msg.ticks, msg.reason or "unknown"
+                        if writer.last_tick is not None and writer.last_tick >= final_tick:
+                            break
+                    elif msg.kind == "error":
+                        raise RunAborted(f"world: {msg.reason}")
+                    elif msg.kind in ("agent_down", "agent_up"):
+                        self._detected(msg.kind, "world", extra)
+                elif kind == "token":
+                    event = json.loads(payload)
+                    agent = self.keys.parse_alive_agent(event["key"])
+                    if agent is not None:
+                        self._detected("agent_up" if event["up"] else "agent_down", "supervisor", {"agent": agent, "wall": event["wall"]})
+                    elif event["key"] == self.keys.alive_world and not event["up"] and world_gone_at is None:
+                        world_gone_at = time.monotonic()  # its last messages may still be queued
+                    self._check_children()
+        finally:
+            progress.close()
+        return reason, status
+
+    def _detected(self, kind: str, by: str, info: dict) -> None:
+        """Log a membership change; for a crash we caused, with the detection latency."""
+        agent = info.get("agent")
+        if not isinstance(agent, int):
+            return
+        fields: dict[str, Any] = {"agent": agent, "by": by}
+        killed = self.faults.kill_times.get(agent)
+        wall = info.get("wall")
+        if kind == "agent_down" and killed is not None and isinstance(wall, (int, float)):
+            fields["latency_ms"] = round((wall - killed) * 1000.0, 3)
+            self.detections.append(fields)
+        tick = info.get("tick") if isinstance(info.get("tick"), int) else (self.writer.last_tick or 0)
+        self._log(kind, tick, **fields)
+
+    def _finish(self, writer: RunWriter, links: LinkStats, reason: str, status: dict) -> int:
+        n = self.form.n
+        complete = is_complete(reason)
         in_flight = None
         if isinstance(status.get("in_flight"), bytes) and len(status["in_flight"]) == n * n * 8:
             in_flight = np.frombuffer(status["in_flight"], dtype="<i8").reshape(n, n)
         links.write(self.run_dir, in_flight)
+        latencies = [d["latency_ms"] for d in self.detections]
         extra = {
             "run_id": self.run_id,
             "clock": self.scenario.clock.mode,
-            "topology": self.options.topology,
+            "topology": "attached" if self.options.attach is not None else self.options.topology,
             "processes": {c.name: c.pid for c in self.children},
-            "exit_codes": {c.name: c.popen.returncode for c in self.children},
+            "exit_codes": {f"{c.name}/{c.pid}": c.popen.returncode for c in self.children},
             **links.totals(in_flight),
             "links": links.per_link(in_flight),
             "rejected": {
@@ -265,6 +366,8 @@ class Supervisor:
             },
             "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers")},
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
+            "detections": self.detections,
+            "detection_latency_ms_max": max(latencies) if latencies else None,
         }
         metrics = writer.close(complete, reason, extra)
         if complete and self.options.plots:
@@ -274,12 +377,15 @@ class Supervisor:
         from licm_swarm.cli import _summary_line
 
         self.echo(_summary_line(metrics) + f"  injected_loss={metrics['injected_loss']}  incidental_loss={metrics['incidental_loss']}")
+        if not metrics["arrived"]:
+            self.echo(f"not arrived: {reason}")
         self.echo(f"run directory: {self.run_dir}")
         return 0 if complete else (130 if reason.startswith("interrupted") else 1)
 
     def _write_processes(self) -> None:
         data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub,
-                "world": self.children[0].pid, "agents": {str(c.agent_id): c.pid for c in self.children[1:]}}
+                "world": self.children[0].pid if self.children else None,
+                "agents": {str(a): c.pid for a, c in self.agents.items()}}
         (self.run_dir / "processes.json").write_text(json.dumps(data, indent=2) + "\n")
 
     def _expected_tokens(self) -> set[str]:
@@ -288,7 +394,9 @@ class Supervisor:
     def _check_children(self) -> None:
         for c in self.children:
             code = c.popen.poll()
-            if code is not None:
+            if code is not None and not c.expected_exit and (c.name == "world" or self.agents.get(c.agent_id) is c):
+                if c.agent_id is not None and code in (0, 143):
+                    continue  # an agent stopped because the run is ending
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-1:] if c.log_path.exists() else []
                 raise RunAborted(f"{c.name} (pid {c.pid}) exited with code {code}" + (f": {tail[0]}" if tail else ""))
 

@@ -102,3 +102,79 @@ class Channel:
         """Forget everything in flight to a receiver that died."""
         for key in list(self._pending):
             self._pending[key] = [(r, b) for r, b in self._pending[key] if r != receiver]
+
+
+def _link_mask(n: int, links: list[tuple[int, int]] | None) -> np.ndarray:
+    """(N, N) bool of the directed links [sender, receiver] (1-based); all links when ``None``."""
+    if links is None:
+        mask = np.ones((n, n), dtype=bool)
+    else:
+        mask = np.zeros((n, n), dtype=bool)
+        for s, r in links:
+            mask[s - 1, r - 1] = True
+    np.fill_diagonal(mask, False)
+    return mask
+
+
+class LinkConditions:
+    """Loss probability and delay of every directed link at every tick: the base channel plus the
+    channel faults of the schedule (delay, loss, burst, partition).  Seeded; call :meth:`at` once
+    per tick, in order (the Gilbert-Elliott burst state and the jitter draws advance with it).
+
+    ``rate_hz`` converts millisecond delays to ticks (rounded up) for the realtime clock.
+    """
+
+    CHANNEL_KINDS = ("delay", "loss", "burst", "partition")
+
+    def __init__(self, n: int, loss: float, delay: int, jitter: int, faults: list, seed: int, rate_hz: float | None = None) -> None:
+        self.n = n
+        self.base_loss = loss
+        self.base_delay = delay
+        self.base_jitter = jitter
+        self.faults = [f for f in faults if f.kind in self.CHANNEL_KINDS]
+        self.masks = [self._mask(f) for f in self.faults]
+        self.rate_hz = rate_hz
+        self.rng = np.random.default_rng([seed, 0x11C])
+        self.bad = [np.zeros((n, n), dtype=bool) for _ in self.faults]
+
+    def _mask(self, fault) -> np.ndarray:  # noqa: ANN001
+        if fault.kind == "partition":
+            group = np.zeros(self.n, dtype=bool)
+            group[[a - 1 for a in fault.agents]] = True
+            return group[:, None] ^ group[None, :]  # links that cross the cut, both ways
+        return _link_mask(self.n, fault.links)
+
+    def _ms_to_ticks(self, ms: float) -> int:
+        if ms <= 0 or not self.rate_hz:
+            return 0
+        return int(np.ceil(ms * self.rate_hz / 1000.0 - 1e-9))
+
+    def at(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
+        """(loss (N, N) float, delay (N, N) int ticks) in force at ``tick``."""
+        n = self.n
+        keep = np.ones((n, n))  # probability a message survives
+        delay = np.full((n, n), self.base_delay, dtype=np.int64)
+        keep *= 1.0 - self.base_loss
+        jitter_draw = self.rng.random((n, n))  # one draw per link per tick, whatever is active
+        if self.base_jitter:
+            delay += np.floor(jitter_draw * (self.base_jitter + 1)).astype(np.int64)
+        for f, mask, bad in zip(self.faults, self.masks, self.bad):
+            if f.kind == "burst":  # the two-state chain runs for the whole run, acting inside the window
+                flip = self.rng.random((n, n))
+                bad[:] = np.where(bad, flip >= f.p_bad_good, flip < f.p_good_bad)
+            active = f.start <= tick and (f.end is None or tick < f.end)
+            if not active:
+                continue
+            if f.kind == "delay":
+                extra = f.ticks + self._ms_to_ticks(f.ms)
+                spread = f.jitter + self._ms_to_ticks(f.jitter_ms)
+                d = extra + (np.floor(jitter_draw * (spread + 1)).astype(np.int64) if spread else 0)
+                delay = np.where(mask, delay + d, delay)
+            elif f.kind == "loss":
+                keep = np.where(mask, keep * (1.0 - f.p), keep)
+            elif f.kind == "burst":
+                p = np.where(bad, f.loss_bad, f.loss_good)
+                keep = np.where(mask, keep * (1.0 - p), keep)
+            elif f.kind == "partition":
+                keep = np.where(mask, 0.0, keep)
+        return 1.0 - keep, delay

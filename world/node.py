@@ -33,7 +33,7 @@ from licm_swarm import engine, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import become_supervised_child
 from licm_swarm.world import physics
-from licm_swarm.world.channel import Broadcast, Channel, TransmitResult
+from licm_swarm.world.channel import Broadcast, Channel, LinkConditions, TransmitResult
 from licm_swarm.zsession import Endpoints, open_session
 
 
@@ -61,6 +61,7 @@ class Inbox:
         self.rejects: Counter[str] = Counter()
         self.late: Counter[int] = Counter()
         self.answered_late: set[int] = set()
+        self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
         with self.cond:
@@ -94,13 +95,13 @@ class Inbox:
                 self.rejects["duplicate"] += 1
                 return
             r.got[agent] = msg
-            if r.expected <= r.got.keys():
+            if (r.expected - self.dead) <= r.got.keys():
                 self.cond.notify_all()
 
     def wait(self, until: float) -> dict[int, object]:
         """Block until every expected agent answered or the monotonic time ``until``."""
         with self.cond:
-            while not self.round.expected <= self.round.got.keys():
+            while not (self.round.expected - self.dead) <= self.round.got.keys():
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     break
@@ -133,6 +134,8 @@ class World:
         self.stop_reason = ""
         self.agent_rejects = np.zeros(n, dtype=np.int64)
         self._alive_lock = threading.Lock()
+        self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
+        self.running = False
         self.obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
 
     # -- callbacks (tiny) ------------------------------------------------------------------------
@@ -154,23 +157,57 @@ class World:
         agent = self.keys.parse_alive_agent(str(sample.key_expr))
         if agent is None or not 1 <= agent <= self.form.n:
             return
+        up = sample.kind == zenoh.SampleKind.PUT
         with self._alive_lock:
-            up = sample.kind == zenoh.SampleKind.PUT
-            self.alive[agent - 1] = up
+            i = agent - 1
+            was = self.alive[i]
+            self.alive[i] = up
             if up:
-                self.ever_alive[agent - 1] = True
+                self.ever_alive[i] = True
+            self.membership.append((time.time(), agent, up, bool(was)))
         with self.inbox.cond:
+            (self.inbox.dead.discard if up else self.inbox.dead.add)(agent)
             self.inbox.cond.notify_all()
 
+    def leader(self, alive: np.ndarray) -> int | None:
+        """The leader's index: the configured one, or with failover the live agent with the highest id."""
+        if alive[self.form.leader] or not self.scenario.agents.failover:
+            return self.form.leader if alive[self.form.leader] else None
+        live = np.flatnonzero(alive)
+        return int(live[-1]) if len(live) else None
+
+    def _apply_membership(self, tick: int) -> None:
+        """Turn liveliness changes seen since the last tick into world state and status events."""
+        with self._alive_lock:
+            changes, self.membership = self.membership, []
+        for wall, agent, up, was in changes:
+            i = agent - 1
+            if up and not was:
+                self.seq_seen[i] = 0  # a restarted process counts its broadcasts from 1 again
+                self.responsive[i] = True
+                self.u_hold[i] = 0.0
+            elif not up and was:
+                self.channel.discard_to(i)
+                self.u_hold[i] = 0.0
+                self.srm_active[i] = False
+            if up != was and self.running:
+                self._status("agent_up" if up else "agent_down", agent=agent, tick=tick, wall=wall)
+
     # -- sensing -------------------------------------------------------------------------------
-    def sensed_obstacles(self, q_i: np.ndarray) -> list[list[float]]:
-        """Obstacles within ``sensing_range`` of ``q_i``, in obstacle-index order."""
-        if self.obstacle_tree is None:
-            return []
+    def sensed_obstacles(self, q_i: np.ndarray, bodies: np.ndarray) -> list[list[float]]:
+        """Obstacles within ``sensing_range`` of ``q_i``, in obstacle-index order, then the bodies
+        of dead agents (they stay where they stopped and are obstacles for the others), by id."""
         r = self.scenario.limits.sensing_range
-        idx = sorted(self.obstacle_tree.query_ball_point(q_i, r * (1 + 1e-9)))
-        obs = self.form.obstacles
-        return [[float(obs[j, 0]), float(obs[j, 1])] for j in idx if physics.within_range(q_i[None], obs[j][None], r)[0]]
+        out = []
+        if self.obstacle_tree is not None:
+            obs = self.form.obstacles
+            for j in sorted(self.obstacle_tree.query_ball_point(q_i, r * (1 + 1e-9))):
+                if physics.within_range(q_i[None], obs[j][None], r)[0]:
+                    out.append([float(obs[j, 0]), float(obs[j, 1])])
+        for j in bodies:
+            if physics.within_range(q_i[None], self.q[j][None], r)[0]:
+                out.append([float(self.q[j, 0]), float(self.q[j, 1])])
+        return out
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> int:
@@ -222,9 +259,9 @@ class World:
         realtime = clock.mode == "realtime"
         period = 1.0 / clock.rate_hz
         deadline_s = clock.deadline_ms / 1000.0
-        loss = np.full((n, n), sc.channel.loss)
-        delay = np.full((n, n), sc.channel.delay, dtype=np.int64)
-        rng_jitter = np.random.default_rng([sc.seed, 0x717])
+        conditions = LinkConditions(n, sc.channel.loss, sc.channel.delay, sc.channel.jitter, sc.faults, sc.seed,
+                                    clock.rate_hz if realtime else None)
+        self.running = True
         t_start = time.monotonic()
         next_tick = t_start
         tick = 0
@@ -233,7 +270,13 @@ class World:
         late_cmds = 0
         while True:
             t0 = time.monotonic()
+            self._apply_membership(tick)
             alive = self.alive.copy()
+            leader = self.leader(alive)
+            if leader is None:
+                reason = "leader lost: no live leader and failover is off" if self.ever_alive.any() else "no live agents"
+                break
+            bodies = np.flatnonzero(self.ever_alive & ~alive)
             live = {i + 1 for i in np.flatnonzero(alive)}
             waited = {i + 1 for i in np.flatnonzero(alive & self.responsive)}
             # 1. localisation and sensing
@@ -241,7 +284,7 @@ class World:
             for i in np.flatnonzero(alive):
                 self.pub_state[i].put(
                     wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": tick,
-                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": self.sensed_obstacles(self.q[i])})
+                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": self.sensed_obstacles(self.q[i], bodies)})
                 )
             # 2. pose broadcasts through the channel
             poses = self.inbox.wait(t0 + (0.45 * period if realtime else deadline_s))
@@ -251,8 +294,8 @@ class World:
             for b in broadcasts:
                 uplink_gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
                 self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
-            d = delay if sc.channel.jitter == 0 else delay + rng_jitter.integers(0, sc.channel.jitter + 1, size=(n, n))
-            result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, d)
+            loss, delay = conditions.at(tick)
+            result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, delay)
             due = self.channel.due(tick)
             # 3. deliveries
             self.inbox.open("cmd", tick, waited & set(poses))
@@ -294,12 +337,12 @@ class World:
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)
             # 5. telemetry, then integrate
-            self.pub_tel.put(self._telemetry(tick, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
+            self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
-            elif engine.stop_reached(self.q, self.form, self.form.leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance):
+            elif engine.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance):
                 reason = "arrived"
             elif tick >= sc.stop.k_max:
                 reason = "k_max"
@@ -314,7 +357,8 @@ class World:
                     overruns += 1
         # final pose row
         final_u = np.zeros((n, 2))
-        self.pub_tel.put(self._telemetry(tick, final_u, self.alive.copy(), np.zeros(n, dtype=bool), None,
+        final_leader = self.leader(self.alive.copy())
+        self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, final_u, self.alive.copy(), np.zeros(n, dtype=bool), None,
                                          np.zeros((n, n), np.uint8), np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64)))
         wall = time.monotonic() - t_start
         sim_time = tick * lim.dt
@@ -324,9 +368,13 @@ class World:
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=sim_time,
         )
-        return 0 if reason in ("arrived", "k_max") else 1
+        # stay until the supervisor has everything and says stop (bounded): our token going away
+        # must not race the last telemetry on its way to the supervisor
+        if reason != "interrupted":
+            self.stop_requested.wait(10.0)
+        return 0 if reason in ("arrived", "k_max") or reason.startswith("leader lost") else 1
 
-    def _telemetry(self, tick: int, u: np.ndarray, alive: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
+    def _telemetry(self, tick: int, leader: int, u: np.ndarray, alive: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
                    delivered: np.ndarray, age: np.ndarray, late: list[int], tick_s: float, uplink_gaps: np.ndarray) -> bytes:
         """One tick for the supervisor: poses at tick k, applied commands, and per-link counts as (N, N) byte grids."""
         n = self.form.n
@@ -336,7 +384,7 @@ class World:
             return (empty if a is None else a.astype(np.uint8)).tobytes()
 
         return wire.encode_raw({
-            "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": self.form.leader,
+            "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": leader,
             "q": self.q.astype("<f8").tobytes(), "u": np.asarray(u, "<f8").tobytes(),
             "heading": self.heading.astype("<f8").tobytes(), "alive": alive.astype(np.uint8).tobytes(),
             "srm": self.srm_active.astype(np.uint8).tobytes(), "trig": triggered.astype(np.uint8).tobytes(),

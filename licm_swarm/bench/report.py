@@ -1,0 +1,91 @@
+"""Rich tables of the benchmark's figures."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+# per section: (title, [(column header, row key, format)])
+COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
+    "floor": ("Zenoh floor: 1 publisher, N answering processes, tick barrier", [
+        ("N", "n", "d"), ("topology", "topology", "s"), ("ticks/s", "ticks_per_s", ",.0f"), ("p50 ms", "p50_ms", ".3f"),
+        ("p99 ms", "p99_ms", ".3f"), ("max ms", "max_ms", ".1f"), ("ticks", "ticks", "d"), ("timeouts", "timeouts", "d"),
+    ]),
+    "lockstep": ("Lockstep emulator (licm-swarm up)", [
+        ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),
+        ("floor ticks/s", "floor_ticks_per_s", ",.0f"), ("lockstep/floor", "ratio_to_floor", ".3f"),
+        ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("incidental loss", "incidental_loss", "d"), ("complete", "complete", "s"),
+    ]),
+    "realtime": ("Realtime emulator", [
+        ("N", "n", "d"), ("Hz", "rate_hz", "g"), ("ticks", "ticks", "d"), ("real-time factor", "real_time_factor", ".4f"),
+        ("late cmds", "late_cmds", "d"), ("overruns", "overruns", "d"), ("incidental loss", "incidental_loss", "d"),
+        ("complete", "complete", "s"),
+    ]),
+    "engine": ("In-process engine, polygon among random obstacles", [
+        ("N", "n", "d"), ("obstacles", "obstacles", "d"), ("steps", "steps", "d"), ("steps/s", "steps_per_s", ",.1f"),
+        ("agent-steps/s", "agent_steps_per_s", ",.0f"), ("agents near obstacle", "agents_near_obstacle", "d"),
+        ("agent-ticks in repulsion", "agent_ticks_in_repulsion", "d"), ("SRM kicks", "srm_triggers", "d"),
+    ]),
+    "memory": ("Peak RSS (VmHWM, MB)", [
+        ("N", "n", "d"), ("agent median", "agent_vmhwm_mb_median", ".1f"), ("agent max", "agent_vmhwm_mb_max", ".1f"),
+        ("world", "world_vmhwm_mb", ".1f"), ("supervisor", "supervisor_vmhwm_mb", ".1f"), ("bare (all deps)", "bare_vmhwm_mb", ".1f"),
+        ("bare (zenoh+numpy)", "bare_zenoh_numpy_vmhwm_mb", ".1f"), ("agent - bare", "agent_over_bare_mb", ".1f"),
+    ]),
+    "startup": ("Startup: up -> first tick (s)", [
+        ("N", "n", "d"), ("median", "up_to_first_tick_s_median", ".2f"), ("runs", "up_to_first_tick_s", "list"),
+    ]),
+    "liveness": ("Failure detection: SIGKILL -> liveliness DELETE", [
+        ("kills", "kills", "d"), ("median ms", "median_ms", ".2f"), ("max ms", "max_ms", ".2f"), ("min ms", "min_ms", ".2f"),
+        ("missed", "missed", "d"),
+    ]),
+}
+
+
+def _fmt(value: Any, spec: str) -> str:
+    if value is None:
+        return "-"
+    if spec == "list":
+        return ", ".join("-" if v is None else f"{v:.2f}" for v in value)
+    if spec == "s" or isinstance(value, bool):
+        return str(value)
+    try:
+        return format(value, spec)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def table(section: str, rows: list[dict]) -> Table:
+    title, cols = COLUMNS[section]
+    t = Table(title=title, title_justify="left")
+    for header, _, spec in cols:
+        t.add_column(header, justify="left" if spec == "s" else "right")
+    t.add_column("note")
+    for i, row in enumerate(rows):
+        note = f"error [{i + 1}]" if row.get("error") else ""
+        if row.get("leftover_processes"):
+            note += f" leftover pids {row['leftover_processes']}"
+        t.add_row(*[_fmt(row.get(key), spec) for _, key, spec in cols], note.strip())
+    errors = [f"[{i + 1}] {row['error']}" for i, row in enumerate(rows) if row.get("error")]
+    if errors:
+        t.caption = "\n".join(errors)
+        t.caption_justify = "left"
+    return t
+
+
+def console() -> Console:
+    """A console wide enough for the tables also when the output is a file or a pipe."""
+    c = Console()
+    return c if c.is_terminal else Console(width=200)
+
+
+def print_all(results: dict, console: Console | None = None) -> None:
+    console = console or globals()["console"]()
+    m = results["machine"]
+    console.print(f"[bold]licm-swarm bench[/] {results['date']}  nproc={m['nproc']}  python={m['python']}  zenoh={m['zenoh']}  "
+                  f"load={m['loadavg_at_start'][0]:.2f}->{m.get('loadavg_at_end', [float('nan')])[0]:.2f}")
+    for name, rows in results["sections"].items():
+        console.print(table(name, rows))
+    if results.get("leftover_processes"):
+        console.print(f"[red]processes still alive: {results['leftover_processes']}[/]")

@@ -1,0 +1,247 @@
+"""The sections of one benchmark run, their sizes (full and ``--quick``) and the JSON they produce."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+SECTIONS = ("floor", "lockstep", "realtime", "engine", "memory", "startup", "liveness")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Sizes and durations of every section."""
+
+    floor_sizes: tuple[int, ...] = (3, 6, 12, 24, 48)
+    floor_topologies: tuple[str, ...] = ("peer", "router")
+    floor_seconds: float = 3.0
+    lockstep_sizes: tuple[int, ...] = (3, 6, 12, 24, 48)
+    lockstep_router_from: int = 24  # also --topology router for N >= this
+    lockstep_k_max: dict[int, int] = field(default_factory=lambda: {3: 600, 6: 600, 12: 400, 24: 300, 48: 200})
+    realtime_sizes: tuple[int, ...] = (6, 24)
+    realtime_rates: tuple[float, ...] = (20.0, 50.0)
+    realtime_seconds: float = 8.0  # k_max = rate * seconds
+    engine_steps: dict[int, int] = field(default_factory=lambda: {6: 2000, 100: 1000, 1000: 300, 5000: 100})
+    memory_n: int = 6
+    memory_k_max: int = 400
+    memory_rate: float = 50.0
+    startup_sizes: tuple[int, ...] = (6, 24)
+    startup_repeats: int = 3
+    startup_k_max: int = 20
+    liveness_kills: int = 20
+
+
+FULL = Plan()
+QUICK = Plan(
+    floor_sizes=(3, 6), floor_seconds=0.5, lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
+    realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, engine_steps={6: 200, 100: 100, 1000: 30},
+    memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5,
+)
+
+
+def machine() -> dict[str, Any]:
+    def version(dist: str) -> str | None:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "nproc": os.cpu_count(), "python": sys.version.split()[0], "implementation": platform.python_implementation(),
+        "platform": platform.platform(), "zenoh": version("eclipse-zenoh"), "numpy": version("numpy"), "scipy": version("scipy"),
+        "pydantic": version("pydantic"), "msgpack": version("msgpack"), "licm_swarm": version("licm-swarm"),
+        "loadavg_at_start": list(os.getloadavg()), "source": source(),
+    }
+
+
+def source() -> dict[str, Any]:
+    """Which code was measured: the package's location, its git commit and uncommitted files if any."""
+    import subprocess
+
+    import licm_swarm
+
+    root = Path(licm_swarm.__file__).resolve().parent.parent
+    out: dict[str, Any] = {"path": str(root), "label": os.environ.get("LICM_BENCH_LABEL")}
+    try:
+        out["commit"] = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                       timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True, timeout=10).stdout
+        out["uncommitted"] = [line[3:] for line in status.splitlines()]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
+def _pids(row: dict) -> list[int]:
+    return list(row.pop("pids", []) or []) + list(row.pop("_pids", []) or [])
+
+
+class Runner:
+    """Runs the selected sections into ``results``; ``on_section`` sees each one as it completes."""
+
+    def __init__(self, plan: Plan, sections: tuple[str, ...], workdir: Path | None = None, keep: bool = False,
+                 echo: Callable[[str], None] = print) -> None:
+        self.plan = plan
+        self.sections = sections
+        self.keep = keep
+        self.echo = echo
+        self.workdir = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="licm-bench-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.started = 0  # processes started (and checked gone after each measurement)
+        self.leftover: set[int] = set()
+        self.results: dict[str, Any] = {
+            "date": _dt.datetime.now(_dt.timezone.utc).astimezone().isoformat(timespec="seconds"),
+            "machine": machine(), "quick": plan is QUICK, "sections": {},
+        }
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _row(self, fn: Callable[[], dict], label: str, **keys: Any) -> dict:
+        t0 = time.monotonic()
+        self.echo(f"  {label} ...")
+        try:
+            row = fn()
+        except Exception as exc:  # noqa: BLE001 - one failed measurement must not lose the others
+            row = {**keys, "error": f"{type(exc).__name__}: {exc}"}
+            self.echo(f"  {label}: ERROR {row['error']}")
+            if os.environ.get("LICM_BENCH_DEBUG"):
+                traceback.print_exc()
+        from licm_swarm.bench.procs import pid_alive, wait_gone
+
+        pids = _pids(row)
+        for pid in pids:
+            wait_gone(pid, 2.0)
+        leftover = sorted({pid for pid in pids if pid_alive(pid)})
+        if leftover:
+            row["leftover_processes"] = leftover
+            self.leftover.update(leftover)
+        self.started += len(set(pids))
+        row["bench_s"] = round(time.monotonic() - t0, 2)
+        return row
+
+    def _run_dir(self, name: str) -> Path:
+        return self.workdir / name
+
+    # -- sections --------------------------------------------------------------------------------
+    def floor(self) -> list[dict]:
+        from licm_swarm.bench import floor
+
+        p = self.plan
+        return [self._row(lambda n=n, t=t: floor.measure(n, t, duration=p.floor_seconds), f"floor n={n} {t}", n=n, topology=t)
+                for t in p.floor_topologies for n in p.floor_sizes]
+
+    def lockstep(self) -> list[dict]:
+        from licm_swarm.bench import emulator
+
+        p = self.plan
+        rows = []
+        for n in p.lockstep_sizes:
+            for topo in ("peer", "router") if n >= p.lockstep_router_from else ("peer",):
+                k = p.lockstep_k_max.get(n, 200)
+
+                def one(n: int = n, topo: str = topo, k: int = k) -> dict:
+                    m = emulator.up(n, self._run_dir(f"lockstep-{n}-{topo}"), k_max=k, topology=topo)
+                    return {"n": n, "topology": topo, "k_max": k, **emulator.figures(m), "_pids": m["_pids"]}
+
+                rows.append(self._row(one, f"lockstep n={n} {topo} k_max={k}", n=n, topology=topo))
+        floor = {(r["n"], r["topology"]): r.get("ticks_per_s") for r in self.results["sections"].get("floor", [])}
+        for r in rows:
+            f = floor.get((r["n"], r["topology"]))
+            r["floor_ticks_per_s"] = f
+            r["ratio_to_floor"] = (r["ticks_per_s"] / f) if (f and r.get("ticks_per_s")) else None
+        return rows
+
+    def realtime(self) -> list[dict]:
+        from licm_swarm.bench import emulator
+
+        p = self.plan
+        rows = []
+        for n in p.realtime_sizes:
+            for hz in p.realtime_rates:
+                k = max(10, int(round(hz * p.realtime_seconds)))
+
+                def one(n: int = n, hz: float = hz, k: int = k) -> dict:
+                    m = emulator.up(n, self._run_dir(f"realtime-{n}-{hz:g}"), k_max=k, clock="realtime", rate=hz)
+                    return {"n": n, "rate_hz": hz, "k_max": k, **emulator.figures(m), "_pids": m["_pids"]}
+
+                rows.append(self._row(one, f"realtime n={n} {hz:g} Hz k_max={k}", n=n, rate_hz=hz))
+        return rows
+
+    def engine(self) -> list[dict]:
+        from licm_swarm.bench import engine_bench
+
+        return [self._row(lambda n=n, s=s: engine_bench.measure(n, s), f"engine n={n} steps={s}", n=n)
+                for n, s in self.plan.engine_steps.items()]
+
+    def memory(self) -> list[dict]:
+        from licm_swarm.bench import memory
+
+        p = self.plan
+        return [self._row(lambda: memory.measure(self._run_dir("memory"), n=p.memory_n, k_max=p.memory_k_max, rate=p.memory_rate),
+                          f"memory n={p.memory_n} realtime {p.memory_rate:g} Hz k_max={p.memory_k_max}", n=p.memory_n)]
+
+    def startup(self) -> list[dict]:
+        from licm_swarm.bench import emulator
+
+        p = self.plan
+        rows = []
+        for n in p.startup_sizes:
+
+            def one(n: int = n) -> dict:
+                values, pids = [], []
+                for i in range(p.startup_repeats):
+                    m = emulator.up(n, self._run_dir(f"startup-{n}-{i}"), k_max=p.startup_k_max)
+                    values.append(m.get("up_to_first_tick_s"))
+                    pids += m["_pids"]
+                ok = [v for v in values if v is not None]
+                return {"n": n, "runs": len(values), "up_to_first_tick_s_median": statistics.median(ok) if ok else None,
+                        "up_to_first_tick_s": values, "_pids": pids}
+
+            rows.append(self._row(one, f"startup n={n} x{p.startup_repeats}", n=n))
+        return rows
+
+    def liveness(self) -> list[dict]:
+        from licm_swarm.bench import liveness
+
+        return [self._row(lambda: liveness.measure(self.plan.liveness_kills), f"liveness {self.plan.liveness_kills} kills")]
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self, on_section: Callable[[str, list[dict]], None] | None = None) -> dict[str, Any]:
+        t0 = time.monotonic()
+        try:
+            for name in SECTIONS:
+                if name not in self.sections:
+                    continue
+                self.echo(f"[{name}]")
+                rows = getattr(self, name)()
+                self.results["sections"][name] = rows
+                if on_section is not None:
+                    on_section(name, rows)
+        finally:
+            self.results["leftover_processes"] = sorted(self.leftover)
+            self.results["processes_started"] = self.started
+            self.results["machine"]["loadavg_at_end"] = list(os.getloadavg())
+            self.results["bench_s"] = round(time.monotonic() - t0, 1)
+            if not self.keep:
+                shutil.rmtree(self.workdir, ignore_errors=True)
+            else:
+                self.results["workdir"] = str(self.workdir)
+        return self.results
+
+
+def write_json(path: Path, results: dict) -> None:
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, path)

@@ -1,0 +1,153 @@
+"""Fault injection: CLI shorthands for the ``[[faults]]`` schedule, and the process faults
+(crash = SIGKILL, freeze = SIGSTOP/SIGCONT) that the supervisor carries out at a tick.
+
+Channel faults (delay, loss, burst, partition) are carried out by the world, which owns the
+radio (``world/channel.py``, :class:`LinkConditions`); the supervisor only owns processes.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from licm_swarm.config import ConfigError, FaultConfig
+
+_KILL = re.compile(r"^(leader|\d+)@(\d+)$")
+_FREEZE = re.compile(r"^(leader|\d+)@(\d+):(\d+(?:\.\d+)?)s$")
+_WINDOW = re.compile(r"^(\d+(?:\.\d+)?)(?:@(\d+)(?::(\d+))?)?$")
+
+
+def parse_kill(text: str, restart_after: int | None) -> FaultConfig:
+    """``2@300`` or ``leader@400``: SIGKILL that agent's process at that tick."""
+    m = _KILL.match(text.strip())
+    if not m:
+        raise ConfigError(f"--kill {text!r}: expected ID@TICK or leader@TICK, e.g. 2@300")
+    return FaultConfig(kind="crash", target=m.group(1), start=int(m.group(2)), restart_after=restart_after)
+
+
+def parse_freeze(text: str) -> FaultConfig:
+    """``3@100:2s``: SIGSTOP agent 3 at tick 100, SIGCONT two seconds later."""
+    m = _FREEZE.match(text.strip())
+    if not m:
+        raise ConfigError(f"--freeze {text!r}: expected ID@TICK:SECONDSs, e.g. 3@100:2s")
+    return FaultConfig(kind="freeze", target=m.group(1), start=int(m.group(2)), duration_s=float(m.group(3)))
+
+
+def parse_window(flag: str, text: str) -> tuple[float, int, int | None]:
+    """``VALUE`` or ``VALUE@START`` or ``VALUE@START:END`` -> (value, start, end)."""
+    m = _WINDOW.match(text.strip())
+    if not m:
+        raise ConfigError(f"{flag} {text!r}: expected VALUE, VALUE@START or VALUE@START:END")
+    return float(m.group(1)), int(m.group(2) or 0), int(m.group(3)) if m.group(3) else None
+
+
+def cli_faults(
+    delay: str | None, jitter: int, loss: str | None, burst: str | None, kills: list[str], freezes: list[str],
+    partitions: list[str], restart_after: int | None,
+) -> list[dict]:
+    """The fault tables that the ``up`` flags ask for (appended to the scenario's ``[[faults]]``)."""
+    out: list[FaultConfig] = []
+    if delay is not None or jitter:
+        value, start, end = parse_window("--delay", delay or "0")
+        if value != int(value):
+            raise ConfigError(f"--delay {delay!r}: ticks are whole numbers")
+        out.append(FaultConfig(kind="delay", ticks=int(value), jitter=jitter, start=start, end=end))
+    if loss is not None:
+        p, start, end = parse_window("--loss", loss)
+        if not 0 <= p <= 1:
+            raise ConfigError(f"--loss {loss!r}: a probability in [0, 1]")
+        out.append(FaultConfig(kind="loss", p=p, start=start, end=end))
+    if burst is not None:
+        p, start, end = parse_window("--burst", burst)
+        if not 0 < p < 1:
+            raise ConfigError(f"--burst {burst!r}: the mean loss rate, in (0, 1)")
+        # Gilbert-Elliott with a lossless good state, a lossy bad state and mean burst length 4 ticks
+        p_bg = 0.25
+        out.append(FaultConfig(kind="burst", p_good_bad=p * p_bg / (1 - p), p_bad_good=p_bg, loss_bad=1.0, start=start, end=end))
+    for text in partitions:
+        try:
+            ids, window = text.split("@", 1) if "@" in text else (text, "0")
+            start, _, end = window.partition(":")
+            agents = [int(a) for a in ids.split(",") if a]
+            out.append(FaultConfig(kind="partition", agents=agents, start=int(start), end=int(end) if end else None))
+        except ValueError:
+            raise ConfigError(f"--partition {text!r}: expected IDS@START:END, e.g. 1,2@100:200") from None
+    out += [parse_kill(k, restart_after) for k in kills]
+    out += [parse_freeze(f) for f in freezes]
+    return [f.model_dump(mode="json") for f in out]
+
+
+@dataclass
+class ProcessFault:
+    fault: FaultConfig
+    done: bool = False
+    agent: int | None = None  # resolved target (1-based)
+    resume_at: float | None = None  # freeze: wall time of SIGCONT
+    resume_tick: int | None = None
+    restart_tick: int | None = None
+
+
+@dataclass
+class ProcessFaults:
+    """Carries out crash and freeze faults as the run's ticks pass.
+
+    ``kill`` / ``stop`` / ``cont`` / ``restart`` act on an agent id; the supervisor passes its
+    own process operations in, so this schedule is testable without processes.
+    """
+
+    faults: list[FaultConfig]
+    signal_agent: Callable[[int, int], bool]  # (agent id, signal) -> was it alive
+    restart_agent: Callable[[int], None]
+    log: Callable[..., None]
+    pending: list[ProcessFault] = field(init=False)
+    kill_times: dict[int, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.pending = [ProcessFault(f) for f in self.faults if f.kind in ("crash", "freeze")]
+
+    def on_tick(self, tick: int, leader_id: int) -> None:
+        now = time.time()
+        for pf in self.pending:
+            f = pf.fault
+            if not pf.done and pf.agent is None and tick >= f.start:
+                pf.agent = leader_id if f.target == "leader" else int(f.target)
+                if f.kind == "crash":
+                    self.kill_times[pf.agent] = time.time()
+                    alive = self.signal_agent(pf.agent, signal.SIGKILL)
+                    self.log("crash", tick, agent=pf.agent, signal="SIGKILL", was_alive=alive, target=f.target)
+                    if f.restart_after:
+                        pf.restart_tick = tick + f.restart_after
+                    else:
+                        pf.done = True
+                else:
+                    alive = self.signal_agent(pf.agent, signal.SIGSTOP)
+                    self.log("freeze", tick, agent=pf.agent, signal="SIGSTOP", was_alive=alive, target=f.target)
+                    pf.resume_at = now + f.duration_s if f.duration_s else None
+                    pf.resume_tick = f.end
+            elif not pf.done and pf.agent is not None:
+                if f.kind == "crash" and pf.restart_tick is not None and tick >= pf.restart_tick:
+                    self.restart_agent(pf.agent)
+                    self.log("restart", tick, agent=pf.agent)
+                    pf.done = True
+        self.poll(tick)
+
+    def poll(self, tick: int | None = None) -> None:
+        """Resume frozen agents whose time is up (called every tick and while waiting)."""
+        now = time.time()
+        for pf in self.pending:
+            if pf.done or pf.fault.kind != "freeze" or pf.agent is None:
+                continue
+            if (pf.resume_at is not None and now >= pf.resume_at) or (pf.resume_tick is not None and tick is not None and tick >= pf.resume_tick):
+                self.signal_agent(pf.agent, signal.SIGCONT)
+                self.log("resume", tick if tick is not None else -1, agent=pf.agent, signal="SIGCONT")
+                pf.done = True
+
+    def resume_all(self) -> None:
+        """Never leave a stopped process behind."""
+        for pf in self.pending:
+            if pf.fault.kind == "freeze" and pf.agent is not None and not pf.done:
+                self.signal_agent(pf.agent, signal.SIGCONT)
+                pf.done = True
