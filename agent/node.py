@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from licm_swarm import engine, wire
+from licm_swarm import wire
+from licm_swarm.formation import Formation
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import become_supervised_child
@@ -35,7 +36,7 @@ class AgentBrain:
     """Transport-free agent logic: feed it decoded messages, it returns the messages to send."""
 
     def __init__(self, scenario: Scenario, agent_id: int) -> None:
-        form = engine.Formation.from_scenario(scenario)
+        form = Formation.from_scenario(scenario)
         if not 1 <= agent_id <= form.n:
             raise ValueError(f"agent id {agent_id} is not in 1..{form.n}")
         self.id = agent_id

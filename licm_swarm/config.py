@@ -194,6 +194,9 @@ class ClockConfig(_Section):
     mode: Literal["lockstep", "realtime"] = Field("lockstep", description="lockstep barrier or fixed-rate realtime.")
     rate_hz: float = Field(20.0, gt=0, le=10_000, description="Tick rate of the realtime clock.")
     deadline_ms: float = Field(2000.0, gt=0, le=600_000, description="Lockstep: wait this long for a late agent.")
+    hold_limit: int = Field(
+        10, ge=0, le=1_000_000, description="A missing command is held this many ticks, then the agent stops (watchdog)."
+    )
 
 
 class ZenohConfig(_Section):

@@ -19,49 +19,11 @@ from scipy.spatial import cKDTree
 
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import Scenario
+from licm_swarm.formation import Formation
 from licm_swarm.world import physics
 
 # k-d tree queries use a slightly larger radius; the exact test is the control law's own.
 _QUERY_SLACK = 1.0 + 1e-9
-
-
-@dataclass(frozen=True)
-class Formation:
-    """Static, array form of a scenario's formation and environment (0-based indices)."""
-
-    n: int
-    leader: int
-    offsets: np.ndarray  # (N, 2) desired offsets d_i from the leader
-    edge_i: np.ndarray  # (E,) directed edges, both directions, sorted by (i, j)
-    edge_j: np.ndarray
-    neighbours: tuple[tuple[int, ...], ...]  # per agent, sorted ids j with a_ij = 1
-    target: np.ndarray  # (2,)
-    obstacles: np.ndarray  # (M, 2)
-    initial: np.ndarray  # (N, 2)
-    initial_heading: np.ndarray  # (N,)
-
-    @classmethod
-    def from_scenario(cls, scenario: Scenario) -> Formation:
-        a = scenario.agents
-        pairs = a.edge_list()
-        directed = sorted(set(pairs) | {(j, i) for i, j in pairs})
-        edge_i = np.array([p[0] for p in directed], dtype=np.int64)
-        edge_j = np.array([p[1] for p in directed], dtype=np.int64)
-        neighbours: list[list[int]] = [[] for _ in range(a.n)]
-        for i, j in directed:
-            neighbours[i].append(j)
-        return cls(
-            n=a.n,
-            leader=a.leader_id - 1,
-            offsets=np.array(a.offsets, dtype=float).T.copy(),
-            edge_i=edge_i,
-            edge_j=edge_j,
-            neighbours=tuple(tuple(nb) for nb in neighbours),
-            target=np.array(scenario.environment.target, dtype=float),
-            obstacles=np.array(scenario.environment.obstacles, dtype=float).reshape(-1, 2),
-            initial=np.array([p[:2] for p in a.initial], dtype=float),
-            initial_heading=np.array([p[2] for p in a.initial], dtype=float),
-        )
 
 
 def _sorted_pairs(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

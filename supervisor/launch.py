@@ -28,7 +28,7 @@ import zenoh
 
 from licm_swarm import wire
 from licm_swarm.config import Scenario
-from licm_swarm.engine import Formation
+from licm_swarm.formation import Formation
 from licm_swarm.proc import ENV_SUPERVISED
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry

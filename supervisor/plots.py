@@ -44,7 +44,7 @@ from matplotlib.patches import Circle
 from scipy.spatial import cKDTree
 
 from licm_swarm.config import Scenario, load_json
-from licm_swarm.engine import Formation
+from licm_swarm.formation import Formation
 from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
 
 DPI = 130

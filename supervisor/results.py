@@ -28,7 +28,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from licm_swarm.config import Scenario, scenario_to_dict
-from licm_swarm.engine import Formation, TickRecord
+from licm_swarm.engine import TickRecord
+from licm_swarm.formation import Formation
 from licm_swarm.world import physics
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]

@@ -9,8 +9,8 @@ Per tick ``k`` (both clocks run the same two rounds):
 4. collect the agents' ``cmd(k)``; a missing command is held from the previous tick (zero-order hold);
 5. publish telemetry for tick ``k`` and integrate ``q[k+1] = q[k] + dt sat(u[k])``.
 
-``lockstep`` waits in steps 2 and 4 until every responsive agent has answered or the deadline
-passed (an agent that missed a deadline is not waited for again until it answers in time);
+``lockstep`` waits in steps 2 and 4 until every live agent has answered or the deadline passed
+(a frozen agent costs one deadline per tick: time only advances by answers or deadlines);
 ``realtime`` runs steps 1-5 at a fixed rate and never waits past its phase of the period.
 """
 
@@ -30,6 +30,7 @@ import zenoh
 from scipy.spatial import cKDTree
 
 from licm_swarm import engine, wire
+from licm_swarm.formation import Formation
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import become_supervised_child
 from licm_swarm.world import physics
@@ -60,7 +61,6 @@ class Inbox:
         self.round = _Round()
         self.rejects: Counter[str] = Counter()
         self.late: Counter[int] = Counter()
-        self.answered_late: set[int] = set()
         self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
@@ -87,7 +87,6 @@ class Inbox:
             if kind != r.kind or msg.k != r.tick:
                 if msg.k < r.tick or (msg.k == r.tick and kind == "pose" and r.kind == "cmd"):
                     self.late[agent] += 1
-                    self.answered_late.add(agent)
                 else:
                     self.rejects["wrong_tick"] += 1
                 return
@@ -117,14 +116,14 @@ class World:
         self.keys = wire.Keys(run_id)
         self.endpoints = endpoints
         self.startup_timeout = startup_timeout
-        self.form = engine.Formation.from_scenario(scenario)
+        self.form = Formation.from_scenario(scenario)
         n = self.form.n
         self.q = self.form.initial.copy()
         self.heading = self.form.initial_heading.copy()
         self.u_hold = np.zeros((n, 2))
         self.alive = np.zeros(n, dtype=bool)  # from liveliness tokens
         self.ever_alive = np.zeros(n, dtype=bool)
-        self.responsive = np.ones(n, dtype=bool)
+        self.missed = np.zeros(n, dtype=np.int64)  # consecutive ticks without a command
         self.srm_active = np.zeros(n, dtype=bool)
         self.seq_seen = np.zeros(n, dtype=np.int64)  # last relayed broadcast seq per sender
         self.channel = Channel(n, scenario.seed)
@@ -184,7 +183,6 @@ class World:
             i = agent - 1
             if up and not was:
                 self.seq_seen[i] = 0  # a restarted process counts its broadcasts from 1 again
-                self.responsive[i] = True
                 self.u_hold[i] = 0.0
             elif not up and was:
                 self.channel.discard_to(i)
@@ -261,6 +259,7 @@ class World:
         deadline_s = clock.deadline_ms / 1000.0
         conditions = LinkConditions(n, sc.channel.loss, sc.channel.delay, sc.channel.jitter, sc.faults, sc.seed,
                                     clock.rate_hz if realtime else None)
+        self._apply_membership(-1)  # the start-up tokens are not membership changes
         self.running = True
         t_start = time.monotonic()
         next_tick = t_start
@@ -278,9 +277,8 @@ class World:
                 break
             bodies = np.flatnonzero(self.ever_alive & ~alive)
             live = {i + 1 for i in np.flatnonzero(alive)}
-            waited = {i + 1 for i in np.flatnonzero(alive & self.responsive)}
             # 1. localisation and sensing
-            self.inbox.open("pose", tick, waited)
+            self.inbox.open("pose", tick, live)
             for i in np.flatnonzero(alive):
                 self.pub_state[i].put(
                     wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": tick,
@@ -298,7 +296,7 @@ class World:
             result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, delay)
             due = self.channel.due(tick)
             # 3. deliveries
-            self.inbox.open("cmd", tick, waited & set(poses))
+            self.inbox.open("cmd", tick, live & set(poses))
             sent_rx: dict[int, dict[tuple[int, int], int]] = {}
             for i in np.flatnonzero(alive):
                 items = due.get(int(i), [])
@@ -328,11 +326,11 @@ class World:
                         delivered[sender1 - 1, i] += 1
                         age[sender1 - 1, i] = tick - sent_tick
             missing = sorted(live - set(cmds))
+            self.missed[[a - 1 for a in cmds]] = 0
             for a in missing:
-                self.responsive[a - 1] = False
-            for a in set(cmds) | (self.inbox.answered_late & live):
-                self.responsive[a - 1] = True
-            self.inbox.answered_late.clear()
+                self.missed[a - 1] += 1
+                if self.missed[a - 1] > clock.hold_limit:
+                    self.u_hold[a - 1] = 0.0  # watchdog: a silent agent stops instead of drifting
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)

@@ -16,6 +16,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("bench.json"), help="JSON results (default bench.json)")
     p.add_argument("--workdir", type=Path, default=None, help="where run directories go (default a temporary directory)")
     p.add_argument("--keep", action="store_true", help="keep the run directories")
+    p.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
+                   help="before each measurement wait up to SECONDS for the cores to be under 25%% busy")
     args = p.parse_args(argv)
     sections = tuple(s.strip() for s in args.only.split(",") if s.strip())
     unknown = [s for s in sections if s not in SECTIONS]
@@ -24,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     from licm_swarm.bench import report
 
     console = report.console()
-    runner = Runner(QUICK if args.quick else FULL, sections, args.workdir, args.keep, echo=lambda s: console.print(s, highlight=False))
+    runner = Runner(QUICK if args.quick else FULL, sections, args.workdir, args.keep, echo=lambda s: console.print(s, highlight=False),
+                    wait_idle=args.wait_idle)
 
     def on_section(name: str, rows: list[dict]) -> None:
         console.print(report.table(name, rows))

@@ -12,6 +12,9 @@ from typing import Callable
 from licm_swarm.bench.procs import Group, group
 
 CLI = [sys.executable, "-m", "licm_swarm.cli"]
+# the polygon arrives after a few hundred ticks; a formation tolerance it never reaches runs every
+# run to k_max, so each figure covers the same number of ticks
+NO_EARLY_STOP = ("--set", "stop.formation_tolerance=1e-9")
 
 
 class RunFailed(RuntimeError):
@@ -26,7 +29,8 @@ def read_json(path: Path) -> dict | None:
 
 
 def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | None = None, topology: str = "peer",
-       timeout: float = 600.0, watch: Callable[[Group, dict], None] | None = None, extra: list[str] | None = None) -> dict:
+       timeout: float = 600.0, watch: Callable[[Group, dict], None] | None = None, extra: list[str] | None = None,
+       run_to_k_max: bool = True) -> dict:
     """One ``licm-swarm up --shape polygon --agents n`` run into ``out``; returns its metrics.
 
     ``watch(group, processes)`` is called once ``processes.json`` exists and must return when it is
@@ -40,7 +44,7 @@ def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | 
         args += ["--clock", clock]
     if rate is not None:
         args += ["--rate", f"{rate:g}"]
-    args += extra or []
+    args += [*NO_EARLY_STOP, *(extra or [])] if run_to_k_max else list(extra or [])
     log = out.parent / f"{out.name}.log"
     out.parent.mkdir(parents=True, exist_ok=True)
     end = time.monotonic() + timeout

@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -51,6 +52,16 @@ def _session(args: argparse.Namespace):  # noqa: ANN202
     return open_session(Endpoints(args.mode, tuple(args.connect), tuple(args.listen)))
 
 
+def _handler(fn, callbacks: str):  # noqa: ANN001, ANN202
+    """``indirect`` (zenoh-python's default, what the emulator uses): the callback runs in a Python
+    thread fed by the network thread; ``direct``: in the network thread itself (one thread hop less)."""
+    if callbacks == "indirect":
+        return fn
+    import zenoh
+
+    return zenoh.handlers.Callback(fn, indirect=False)
+
+
 def _answer(args: argparse.Namespace) -> int:
     with _session(args) as session:
         pub = session.declare_publisher(f"bench/{args.run}/reply/{args.id}")
@@ -58,7 +69,7 @@ def _answer(args: argparse.Namespace) -> int:
         def on_tick(sample) -> None:  # noqa: ANN001 - tiny: echo the payload, nothing else
             pub.put(sample.payload)
 
-        sub = session.declare_subscriber(f"bench/{args.run}/tick", on_tick)
+        sub = session.declare_subscriber(f"bench/{args.run}/tick", _handler(on_tick, args.callbacks))
         token = session.liveliness().declare_token(f"bench/{args.run}/alive/{args.id}")  # last: subscriber is visible
         try:
             while True:
@@ -113,7 +124,7 @@ def _publish(args: argparse.Namespace) -> int:
 
     t_open = time.monotonic()
     with _session(args) as session:
-        sub = session.declare_subscriber(f"bench/{args.run}/reply/*", barrier.on_reply)
+        sub = session.declare_subscriber(f"bench/{args.run}/reply/*", _handler(barrier.on_reply, args.callbacks))
         alive = session.liveliness().declare_subscriber(f"bench/{args.run}/alive/*", on_alive, history=True)
         pub = session.declare_publisher(f"bench/{args.run}/tick")
         try:
@@ -137,6 +148,8 @@ def _publish(args: argparse.Namespace) -> int:
             for _ in range(args.warmup):
                 timeouts += not one_tick()
             lat: list[float] = []
+            print("T0", flush=True)  # the benchmark reads the answerers' CPU time now and at the end
+            cpu0 = time.process_time()
             t0 = time.perf_counter()
             end = t0 + args.duration if args.duration > 0 else math.inf
             while (args.ticks <= 0 or len(lat) < args.ticks) and time.perf_counter() < end:
@@ -144,6 +157,7 @@ def _publish(args: argparse.Namespace) -> int:
                 timeouts += not one_tick()
                 lat.append(time.perf_counter() - t)
             elapsed = time.perf_counter() - t0
+            cpu = time.process_time() - cpu0
         finally:
             alive.undeclare()
             sub.undeclare()
@@ -155,7 +169,7 @@ def _publish(args: argparse.Namespace) -> int:
     print(json.dumps({
         "ticks": len(lat), "seconds": elapsed, "ticks_per_s": len(lat) / elapsed if elapsed > 0 else None,
         "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": lat[-1] * 1e3, "timeouts": timeouts, "stray_replies": barrier.stray,
-        "startup_s": startup_s,
+        "startup_s": startup_s, "publisher_cpu_ms_per_tick": cpu * 1e3 / len(lat) if lat else None,
     }), flush=True)
     return 0
 
@@ -174,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--tick-timeout", type=float, default=2.0)
     p.add_argument("--startup-timeout", type=float, default=120.0)
+    p.add_argument("--callbacks", choices=["indirect", "direct"], default="indirect")
     args = p.parse_args(argv)
     from licm_swarm.proc import become_supervised_child
 
@@ -193,7 +208,7 @@ def child_env() -> dict[str, str]:
 
 
 def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int = 0, warmup: int = 100,
-            startup_timeout: float = 120.0) -> dict:
+            startup_timeout: float = 120.0, callbacks: str = "indirect") -> dict:
     """Ticks/s of the barrier with ``n`` answering processes; every child is gone on return."""
     from licm_swarm.bench.procs import group
     from licm_swarm.zsession import free_port
@@ -207,24 +222,55 @@ def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int
     module = "licm_swarm.bench.floor"
     with group() as g:
         pub = g.python(module, "publish", "--run", run, "--n", str(n), *pub_args, "--duration", str(duration),
-                       "--ticks", str(ticks), "--warmup", str(warmup), "--startup-timeout", str(startup_timeout),
+                       "--ticks", str(ticks), "--warmup", str(warmup), "--startup-timeout", str(startup_timeout), "--callbacks", callbacks,
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
         for i in range(1, n + 1):
-            g.python(module, "answer", "--run", run, "--id", str(i), *ans_args, env=env)
+            g.python(module, "answer", "--run", run, "--id", str(i), *ans_args, "--callbacks", callbacks, env=env)
         limit = startup_timeout + (duration if duration > 0 else 600.0) + 60.0
-        try:
-            out, err = pub.communicate(timeout=limit)
-        except subprocess.TimeoutExpired as exc:
-            raise RuntimeError(f"floor n={n} {topology}: publisher did not finish in {limit:.0f} s") from exc
+        answerers = [p.pid for p in g.popens[1:]]
+        lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+
+        def read() -> None:
+            for line in pub.stdout:
+                lines.put(line.strip())
+            lines.put(None)
+
+        threading.Thread(target=read, daemon=True).start()
+        end = time.monotonic() + limit
+        cpu0 = cpu1 = None
+        result = None
+        while True:
+            try:
+                line = lines.get(timeout=max(0.01, end - time.monotonic()))
+            except queue.Empty as exc:
+                raise RuntimeError(f"floor n={n} {topology}: publisher did not finish in {limit:.0f} s") from exc
+            if line is None:
+                break
+            if line == "T0":
+                cpu0 = sum(cpu_seconds(pid) or 0.0 for pid in answerers)
+            elif line.startswith("{"):
+                cpu1 = sum(cpu_seconds(pid) or 0.0 for pid in answerers)
+                result = json.loads(line)
+        pub.wait(timeout=30)
+        err = pub.stderr.read()
         dead = [p.pid for p in g.popens[1:] if p.poll() is not None]
         pids = list(g.pids)
-    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-    if pub.returncode != 0 or not lines:
-        raise RuntimeError(f"floor n={n} {topology}: publisher exited {pub.returncode}: {(lines or [err.strip()[-500:]])[-1]}")
-    result = json.loads(lines[-1])
+    if pub.returncode != 0 or result is None:
+        raise RuntimeError(f"floor n={n} {topology}: publisher exited {pub.returncode}: {err.strip()[-500:]}")
     if "error" in result:
         raise RuntimeError(f"floor n={n} {topology}: {result['error']}")
-    return {"n": n, "topology": topology, **result, "answerers_died": len(dead), "pids": pids}
+    if cpu0 is not None and cpu1 is not None and result.get("ticks"):
+        result["answerer_cpu_ms_per_tick"] = (cpu1 - cpu0) * 1e3 / result["ticks"] / n  # per answerer
+    return {"n": n, "topology": topology, "callbacks": callbacks, **result, "answerers_died": len(dead), "pids": pids}
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of ``pid`` (all its threads) from ``/proc/<pid>/stat``."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 if __name__ == "__main__":

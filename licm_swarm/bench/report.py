@@ -64,6 +64,8 @@ def table(section: str, rows: list[dict]) -> Table:
     t.add_column("note")
     for i, row in enumerate(rows):
         note = f"error [{i + 1}]" if row.get("error") else ""
+        if row.get("foreign_cpu_frac", 0) >= 0.1:
+            note += f" others used {row['foreign_cpu_frac']:.0%} CPU"
         if row.get("leftover_processes"):
             note += f" leftover pids {row['leftover_processes']}"
         t.add_row(*[_fmt(row.get(key), spec) for _, key, spec in cols], note.strip())

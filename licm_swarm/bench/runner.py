@@ -92,8 +92,9 @@ class Runner:
     """Runs the selected sections into ``results``; ``on_section`` sees each one as it completes."""
 
     def __init__(self, plan: Plan, sections: tuple[str, ...], workdir: Path | None = None, keep: bool = False,
-                 echo: Callable[[str], None] = print) -> None:
+                 echo: Callable[[str], None] = print, wait_idle: float = 0.0) -> None:
         self.plan = plan
+        self.wait_idle = wait_idle
         self.sections = sections
         self.keep = keep
         self.echo = echo
@@ -108,8 +109,12 @@ class Runner:
 
     # -- helpers ---------------------------------------------------------------------------------
     def _row(self, fn: Callable[[], dict], label: str, **keys: Any) -> dict:
+        from licm_swarm.bench import cpu
+
+        busy_before = cpu.wait_quiet(self.wait_idle) if self.wait_idle > 0 else None
         t0 = time.monotonic()
-        self.echo(f"  {label} ...")
+        self.echo(f"  {label} ..." + (f" (cores {busy_before:.0%} busy before)" if busy_before is not None else ""))
+        meter = cpu.Meter().start()
         try:
             row = fn()
         except Exception as exc:  # noqa: BLE001 - one failed measurement must not lose the others
@@ -127,7 +132,12 @@ class Runner:
             row["leftover_processes"] = leftover
             self.leftover.update(leftover)
         self.started += len(set(pids))
+        # other work on the machine skews every figure: record how much there was
+        row.update(meter.stop())
+        if busy_before is not None:
+            row["cpu_busy_before"] = round(busy_before, 3)
         row["bench_s"] = round(time.monotonic() - t0, 2)
+        row["loadavg_1m"] = round(os.getloadavg()[0], 2)
         return row
 
     def _run_dir(self, name: str) -> Path:

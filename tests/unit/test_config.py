@@ -198,6 +198,17 @@ BAD_CASES = {
     "malformed_toml_unclosed_array": (ADJ, "adjacency = [[0, 1, 1], [1, 0, 1]", ["malformed TOML"]),
     "adjacency_entry_not_binary": (ADJ, "adjacency = [[0, 2, 1], [1, 0, 1], [1, 1, 0]]", ["adjacency"]),
     "nan_in_initial": ("[-4.0, -1.5, 0.0]", "[nan, -1.5, 0.0]", ["agents.initial"]),
+    # the fault schedule ([[faults]] tables)
+    "fault_end_not_after_start": (
+        None, '[[faults]]\nkind = "loss"\np = 0.5\nstart = 10\nend = 10', ["faults.0", "end (10) must be after start (10)"]
+    ),
+    "fault_crash_without_target": (None, '[[faults]]\nkind = "crash"\nstart = 10', ["faults.0", "crash needs target"]),
+    "fault_target_out_of_range": (
+        None, '[[faults]]\nkind = "crash"\nstart = 10\ntarget = "7"', ["faults", "[7]", "not in 1..3"]
+    ),
+    "fault_partition_without_agents": (
+        None, '[[faults]]\nkind = "partition"\nstart = 1\nend = 5', ["faults.0", "partition needs agents"]
+    ),
 }
 
 
@@ -301,7 +312,8 @@ def test_overrides_reach_the_scenario():
             "name=custom",
         ],
     )
-    assert s.gains.epsilon == 0.3 and s.gains.kappa_value == 0.3
+    # kappa is its own gain now (default 0.05), not tied to epsilon
+    assert s.gains.epsilon == 0.3 and s.gains.kappa == 0.05
     assert s.srm.enabled is False
     assert tuple(s.environment.target) == (10.0, 12.5)
     assert s.stop.k_max == 123 and s.limits.v_max == 0.25 and s.name == "custom"

@@ -287,6 +287,10 @@ def test_saturate_huge_finite_command_keeps_direction():
         dict(srm_magnitude=0.0),
         dict(srm_window=0),
         dict(srm_hold=0),
+        dict(srm_stall_window=0),
+        dict(srm_stall_distance=-0.01),
+        dict(srm_stall_goal_force=-0.01),
+        dict(srm_stall_distance=float("nan")),
         dict(epsilon=float("nan")),
     ],
 )
@@ -295,15 +299,28 @@ def test_law_params_rejects_bad_values(bad):
         params(**bad)
 
 
-def test_law_params_from_scenario_defaults_kappa_to_epsilon():
+def test_law_params_from_scenario_kappa_is_its_own_gain():
     from licm_swarm.scenarios import resolve
 
+    # kappa defaults to 0.05 whatever epsilon is (no longer "default epsilon")
     s = resolve(shape="triangle", overrides=["gains.epsilon=0.3", "srm.window=5", "limits.v_max=0.2"])
     p = LawParams.from_scenario(s)
-    assert p.epsilon == 0.3 and p.kappa == 0.3
+    assert p.epsilon == 0.3 and p.kappa == 0.05
     assert p.srm_window == 5 and p.v_max == 0.2
     s = resolve(shape="triangle", overrides=["gains.kappa=0.07"])
     assert LawParams.from_scenario(s).kappa == 0.07
+    s = resolve(shape="triangle", overrides=["gains.kappa=0"])
+    assert LawParams.from_scenario(s).kappa == 0.0
+
+
+def test_law_params_from_scenario_carries_the_stall_detector():
+    from licm_swarm.scenarios import resolve
+
+    p = LawParams.from_scenario(resolve(shape="triangle"))
+    assert (p.srm_stall_window, p.srm_stall_distance, p.srm_stall_goal_force) == (20, 0.05, 0.05)  # SrmConfig defaults
+    s = resolve(shape="triangle", overrides=["srm.stall_window=7", "srm.stall_distance=0.2", "srm.stall_goal_force=0.01"])
+    p = LawParams.from_scenario(s)
+    assert (p.srm_stall_window, p.srm_stall_distance, p.srm_stall_goal_force) == (7, 0.2, 0.01)
 
 
 # ------------------------------------------------------------------------------------------
@@ -400,20 +417,28 @@ def _lmp_pair():
 
 
 FREE = (arr([[0.0, 2.0]]), arr([[0.0, 0.0]]))  # no repulsion: never a local minimum
+HERE = arr([[0.0, 0.0]])  # a fixed position for the force-detector tests
 
 
-def _run(seq, p, state=None):
+def _run(seq, p, state=None, qs=None):
+    """Feed (goal, repulsive) pairs, at positions ``qs`` (default: always HERE)."""
     state = state or SrmState.initial(1)
     gammas, trig = [], []
-    for goal, rep in seq:
-        g, state, t = stress_response(goal, rep, state, p)
+    for k, (goal, rep) in enumerate(seq):
+        q = HERE if qs is None else arr([qs[k]])
+        g, state, t = stress_response(q, goal, rep, state, p)
         gammas.append(g[0].copy())
         trig.append(bool(t[0]))
     return np.array(gammas), trig, state
 
 
+def force_only(**kw) -> LawParams:
+    """Params whose stall detector cannot fire within these short sequences (window 1000)."""
+    return params(srm_stall_window=1000, **kw)
+
+
 def test_srm_triggers_only_after_window_consecutive_ticks():
-    p = params(srm_window=3, srm_hold=4, srm_magnitude=0.5)
+    p = force_only(srm_window=3, srm_hold=4, srm_magnitude=0.5)
     lmp = _lmp_pair()
     # LMP, LMP, free (resets), LMP, LMP -> never 3 in a row -> no trigger
     gam, trig, _ = _run([lmp, lmp, FREE, lmp, lmp], p)
@@ -428,7 +453,7 @@ def test_srm_triggers_only_after_window_consecutive_ticks():
 
 
 def test_srm_holds_for_hold_ticks_then_stops():
-    p = params(srm_window=2, srm_hold=4, srm_magnitude=0.5)
+    p = force_only(srm_window=2, srm_hold=4, srm_magnitude=0.5)
     lmp = _lmp_pair()
     # ticks 0,1 LMP -> trigger at tick 1; Gamma on at ticks 1,2,3,4 (4 ticks) even though the
     # condition is gone, off from tick 5.
@@ -441,23 +466,23 @@ def test_srm_holds_for_hold_ticks_then_stops():
 
 
 def test_srm_direction_is_goal_rotated_plus_90_and_frozen_while_held():
-    p = params(srm_window=1, srm_hold=3, srm_magnitude=0.5)
+    p = force_only(srm_window=1, srm_hold=3, srm_magnitude=0.5)
     # goal (3, 4) against repulsion (-3, -4): rotated +90 deg = (-4, 3)/5 -> 0.5 * (-0.8, 0.6)
     goal, rep = arr([[3.0, 4.0]]), arr([[-3.0, -4.0]])
-    g, state, t = stress_response(goal, rep, SrmState.initial(1), p)
+    g, state, t = stress_response(HERE, goal, rep, SrmState.initial(1), p)
     assert t[0]
     np.testing.assert_allclose(g, [[-0.4, 0.3]], rtol=1e-14)
     # counter-clockwise of the goal: cross(goal, Gamma) > 0, dot = 0
     assert goal[0, 0] * g[0, 1] - goal[0, 1] * g[0, 0] > 0
     assert abs(goal[0] @ g[0]) < 1e-15
     # while held, a different goal does not turn Gamma
-    g2, state, t2 = stress_response(arr([[1.0, 0.0]]), arr([[0.0, 0.0]]), state, p)
+    g2, state, t2 = stress_response(HERE, arr([[1.0, 0.0]]), arr([[0.0, 0.0]]), state, p)
     assert not t2[0]
     np.testing.assert_allclose(g2, [[-0.4, 0.3]], rtol=1e-14)
 
 
 def test_srm_counts_one_trigger_per_activation():
-    p = params(srm_window=2, srm_hold=5, srm_magnitude=0.5)
+    p = force_only(srm_window=2, srm_hold=5, srm_magnitude=0.5)
     lmp = _lmp_pair()
     # a persistent minimum: trigger at tick 1; held for ticks 1..5 with no new trigger; the
     # condition keeps counting, so it re-triggers as soon as the hold ends (tick 6): 2 triggers
@@ -472,14 +497,16 @@ def test_srm_counts_one_trigger_per_activation():
 
 
 def test_srm_disabled_gives_zero_and_leaves_state():
-    p = params(srm_enabled=False, srm_window=1)
+    p = params(srm_enabled=False, srm_window=1, srm_stall_window=1)
     goal, rep = _lmp_pair()
-    state = SrmState(np.array([7]), np.array([3]), np.array([[0.0, 1.0]]))
-    g, new, t = stress_response(goal, rep, state, p)
+    state = SrmState(np.array([7]), np.array([3]), np.array([[0.0, 1.0]]), np.array([[0.0, 0.0]]), np.array([19]), np.array([True]))
+    g, new, t = stress_response(HERE, goal, rep, state, p)
     np.testing.assert_array_equal(g, [[0.0, 0.0]])
     assert not t.any()
     np.testing.assert_array_equal(new.stuck, [7])
     np.testing.assert_array_equal(new.hold, [3])
+    np.testing.assert_array_equal(new.age, [19])  # the progress window does not advance either
+    np.testing.assert_array_equal(new.repelled, [True])
 
 
 def test_srm_gamma_enters_the_leader_command():
