@@ -73,6 +73,18 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
                 s.terminate()
 
     m = emulator.up(n, out, k_max=k_max, topology=topology, watch=watch)
+    summary = cpu_summary(n, topology, m, state)
+    summary["_pids"] = m.get("_pids", [])
+    summary["metrics"] = m
+    if py_spy is not None:
+        summary["py_spy"] = {name: top_functions(py_spy / f"{name}.txt") for name in ("world", "agent-1", "supervisor")
+                             if (py_spy / f"{name}.txt").exists()}
+    return summary
+
+
+def cpu_summary(n: int, topology: str, m: dict, state: dict) -> dict:
+    if not state:
+        return {"n": n, "topology": topology, "ticks": m.get("ticks"), "cpu_ms_per_tick": {}}
     ticks = (m.get("ticks") or 0) - state["tick0"]
     per_tick = {k: (state["cpu1"][k] - state["cpu0"][k]) * 1e3 / ticks for k in state["cpu0"]
                 if state["cpu0"][k] is not None and ticks > 0}
@@ -85,9 +97,6 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
                             "all_agents": sum(agents), "total": sum(per_tick.values())},
         "per_process_cpu_ms_per_tick": per_tick,
     }
-    if py_spy is not None:
-        summary["py_spy"] = {name: top_functions(py_spy / f"{name}.txt") for name in ("world", "agent-1", "supervisor")
-                             if (py_spy / f"{name}.txt").exists()}
     return summary
 
 
@@ -134,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = profile_up(args.agents, args.k_max, work / "run", args.topology, args.py_spy, args.rate)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    summary.pop("_pids", None)
+    summary["metrics"] = emulator.figures(summary["metrics"])
     text = json.dumps(summary, indent=2)
     print(text)
     if args.out:

@@ -10,13 +10,16 @@ from rich.table import Table
 # per section: (title, [(column header, row key, format)])
 COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
     "floor": ("Zenoh floor: 1 publisher, N answering processes, tick barrier", [
-        ("N", "n", "d"), ("topology", "topology", "s"), ("ticks/s", "ticks_per_s", ",.0f"), ("p50 ms", "p50_ms", ".3f"),
-        ("p99 ms", "p99_ms", ".3f"), ("max ms", "max_ms", ".1f"), ("ticks", "ticks", "d"), ("timeouts", "timeouts", "d"),
+        ("N", "n", "d"), ("topology", "topology", "s"), ("callbacks", "callbacks", "s"), ("ticks/s", "ticks_per_s", ",.0f"),
+        ("p50 ms", "p50_ms", ".3f"), ("p99 ms", "p99_ms", ".3f"), ("max ms", "max_ms", ".1f"), ("ticks", "ticks", "d"),
+        ("timeouts", "timeouts", "d"), ("pub CPU ms/tick", "publisher_cpu_ms_per_tick", ".3f"), ("answerer CPU ms/tick", "answerer_cpu_ms_per_tick", ".3f"),
     ]),
     "lockstep": ("Lockstep emulator (licm-swarm up)", [
         ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),
         ("floor ticks/s", "floor_ticks_per_s", ",.0f"), ("lockstep/floor", "ratio_to_floor", ".3f"),
         ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("incidental loss", "incidental_loss", "d"), ("complete", "complete", "s"),
+        ("world CPU ms/tick", "world_cpu_ms_per_tick", ".2f"), ("agent CPU ms/tick", "agent_cpu_ms_per_tick", ".2f"),
+        ("supervisor CPU ms/tick", "supervisor_cpu_ms_per_tick", ".2f"), ("total CPU ms/tick", "total_cpu_ms_per_tick", ".1f"),
     ]),
     "realtime": ("Realtime emulator", [
         ("N", "n", "d"), ("Hz", "rate_hz", "g"), ("ticks", "ticks", "d"), ("real-time factor", "real_time_factor", ".4f"),

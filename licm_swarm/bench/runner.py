@@ -27,6 +27,7 @@ class Plan:
     floor_sizes: tuple[int, ...] = (3, 6, 12, 24, 48)
     floor_topologies: tuple[str, ...] = ("peer", "router")
     floor_seconds: float = 3.0
+    floor_direct_topologies: tuple[str, ...] = ("peer",)  # also with callbacks in Zenoh's own thread (indirect=False)
     lockstep_sizes: tuple[int, ...] = (3, 6, 12, 24, 48)
     lockstep_router_from: int = 24  # also --topology router for N >= this
     lockstep_k_max: dict[int, int] = field(default_factory=lambda: {3: 600, 6: 600, 12: 400, 24: 300, 48: 200})
@@ -45,7 +46,7 @@ class Plan:
 
 FULL = Plan()
 QUICK = Plan(
-    floor_sizes=(3, 6), floor_seconds=0.5, lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
+    floor_sizes=(3, 6), floor_seconds=0.5, floor_direct_topologies=(), lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
     realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, engine_steps={6: 200, 100: 100, 1000: 30},
     memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5,
 )
@@ -148,11 +149,13 @@ class Runner:
         from licm_swarm.bench import floor
 
         p = self.plan
-        return [self._row(lambda n=n, t=t: floor.measure(n, t, duration=p.floor_seconds), f"floor n={n} {t}", n=n, topology=t)
-                for t in p.floor_topologies for n in p.floor_sizes]
+        runs = [(t, "indirect") for t in p.floor_topologies] + [(t, "direct") for t in p.floor_direct_topologies]
+        return [self._row(lambda n=n, t=t, cb=cb: floor.measure(n, t, duration=p.floor_seconds, callbacks=cb),
+                          f"floor n={n} {t} callbacks={cb}", n=n, topology=t, callbacks=cb)
+                for t, cb in runs for n in p.floor_sizes]
 
     def lockstep(self) -> list[dict]:
-        from licm_swarm.bench import emulator
+        from licm_swarm.bench import emulator, profile
 
         p = self.plan
         rows = []
@@ -161,11 +164,16 @@ class Runner:
                 k = p.lockstep_k_max.get(n, 200)
 
                 def one(n: int = n, topo: str = topo, k: int = k) -> dict:
-                    m = emulator.up(n, self._run_dir(f"lockstep-{n}-{topo}"), k_max=k, topology=topo)
-                    return {"n": n, "topology": topo, "k_max": k, **emulator.figures(m), "_pids": m["_pids"]}
+                    s = profile.profile_up(n, k, self._run_dir(f"lockstep-{n}-{topo}"), topo)
+                    c = s["cpu_ms_per_tick"]
+                    return {"n": n, "topology": topo, "k_max": k, **emulator.figures(s["metrics"]),
+                            "world_cpu_ms_per_tick": c.get("world"), "agent_cpu_ms_per_tick": c.get("agent_mean"),
+                            "supervisor_cpu_ms_per_tick": c.get("supervisor"), "total_cpu_ms_per_tick": c.get("total"),
+                            "_pids": s["_pids"]}
 
                 rows.append(self._row(one, f"lockstep n={n} {topo} k_max={k}", n=n, topology=topo))
-        floor = {(r["n"], r["topology"]): r.get("ticks_per_s") for r in self.results["sections"].get("floor", [])}
+        floor = {(r["n"], r["topology"]): r.get("ticks_per_s") for r in self.results["sections"].get("floor", [])
+                 if r.get("callbacks", "indirect") == "indirect"}
         for r in rows:
             f = floor.get((r["n"], r["topology"]))
             r["floor_ticks_per_s"] = f

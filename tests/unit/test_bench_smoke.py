@@ -20,9 +20,9 @@ def positive_finite(x: object) -> bool:
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("topology", ["peer", "router"])
-def test_floor_two_answerers(topology: str) -> None:
-    result = floor.measure(2, topology, ticks=300, warmup=20)
+@pytest.mark.parametrize(("topology", "callbacks"), [("peer", "indirect"), ("router", "indirect"), ("peer", "direct")])
+def test_floor_two_answerers(topology: str, callbacks: str) -> None:
+    result = floor.measure(2, topology, ticks=300, warmup=20, callbacks=callbacks)
     pids = result.pop("pids")
     assert len(pids) == 3  # the publisher and two answerers, each its own OS process
     assert result["ticks"] == 300
@@ -48,7 +48,8 @@ def test_obstacle_scenario_is_seeded() -> None:
 
 @pytest.mark.timeout(120)
 def test_runner_writes_json_and_table(tmp_path) -> None:  # noqa: ANN001
-    plan = runner.Plan(floor_sizes=(2,), floor_topologies=("peer",), floor_seconds=0.3, engine_steps={6: 20})
+    plan = runner.Plan(floor_sizes=(2,), floor_topologies=("peer",), floor_direct_topologies=(), floor_seconds=0.3,
+                       engine_steps={6: 20})
     r = runner.Runner(plan, ("floor", "engine"), workdir=tmp_path / "work", echo=lambda s: None)
     results = r.run()
     assert results["leftover_processes"] == [] and results["processes_started"] == 3

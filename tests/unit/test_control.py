@@ -509,6 +509,149 @@ def test_srm_disabled_gives_zero_and_leaves_state():
     np.testing.assert_array_equal(new.repelled, [True])
 
 
+# ------------------------------------------------------------------------------------------
+# eq. (9), second detector: stall (no net progress over a window while repulsion acts)
+
+STALL_W = 20
+# goal (1, 0) against a repulsion (-0.5, 0) that does not cancel it: |resultant| 0.5 > 0.1 * 1, so
+# the force detector never fires; Gamma of a stall = 0.5 * rot90((1, 0)) = (0, 0.5)
+PUSHED = (arr([[1.0, 0.0]]), arr([[-0.5, 0.0]]))
+UNPUSHED = (arr([[1.0, 0.0]]), arr([[0.0, 0.0]]))
+
+
+def stall_params(**kw) -> LawParams:
+    base = dict(srm_stall_window=STALL_W, srm_stall_distance=0.05, srm_stall_goal_force=0.05, srm_hold=15, srm_magnitude=0.5)
+    base.update(kw)
+    return params(**base)
+
+
+def oscillating(ticks: int) -> list[list[float]]:
+    """Positions of an agent that steps +0.1, -0.1, +0.1, ... along x from the origin."""
+    return [[0.1 if k % 2 == 0 else 0.0, 0.0] for k in range(ticks)]
+
+
+def test_pushed_pair_is_not_a_force_local_minimum():
+    # precondition of the stall tests below: only the stall detector can fire on PUSHED
+    assert not local_minimum(*PUSHED, stall_params())[0]
+
+
+def test_srm_initial_state_with_and_without_positions():
+    q = arr([[1.0, 2.0], [3.0, 4.0], [-5.0, 6.0]])
+    s = SrmState.initial(3, q)
+    np.testing.assert_array_equal(s.anchor, q)
+    np.testing.assert_array_equal(s.age, [0, 0, 0])
+    np.testing.assert_array_equal(s.repelled, [False] * 3)
+    np.testing.assert_array_equal(s.hold, [0, 0, 0])
+    np.testing.assert_array_equal(s.stuck, [0, 0, 0])
+    q[0, 0] = 99.0  # the state keeps its own copy
+    assert s.anchor[0, 0] == 1.0
+    s = SrmState.initial(3)
+    np.testing.assert_array_equal(s.age, [-1, -1, -1])  # anchor set by the first call
+    assert s.anchor.shape == (3, 2) and s.direction.shape == (3, 2)
+    one = SrmState.initial(3, arr([[1.0, 2.0], [3.0, 4.0], [-5.0, 6.0]])).take(np.array([2]))
+    np.testing.assert_array_equal(one.anchor, [[-5.0, 6.0]])
+    assert one.age.shape == (1,) and one.repelled.shape == (1,)
+
+
+def test_stall_oscillation_in_front_of_an_obstacle_triggers_at_the_end_of_the_window():
+    # anchor (0, 0) at age 0; call k has age k + 1, so the window ends at call W - 1 = 19, where the
+    # oscillating agent is back at x = 0: net motion 0 < 0.05 although every step is 0.1 long.
+    p = stall_params()
+    gam, trig, state = _run([PUSHED] * STALL_W, p, SrmState.initial(1, HERE), oscillating(STALL_W))
+    assert trig == [False] * (STALL_W - 1) + [True]
+    np.testing.assert_array_equal(gam[:-1], np.zeros((STALL_W - 1, 2)))
+    np.testing.assert_allclose(gam[-1], [0.0, 0.5], atol=1e-16)  # goal (1, 0) turned +90 degrees
+    assert state.hold[0] == 15
+    # a fresh window starts at the trigger tick
+    assert state.age[0] == 0
+    np.testing.assert_array_equal(state.anchor, [[0.0, 0.0]])
+
+
+def test_stall_keeps_triggering_window_after_window_with_hold_in_between():
+    # 40 ticks of oscillation: triggers at 19 and 39; Gamma on for the 15 ticks 19..33 and from 39
+    p = stall_params()
+    gam, trig, _ = _run([PUSHED] * (2 * STALL_W), p, SrmState.initial(1, HERE), oscillating(2 * STALL_W))
+    assert [k for k, t in enumerate(trig) if t] == [19, 39]
+    assert [k for k, g in enumerate(gam) if norm2(g[None])[0] > 0] == list(range(19, 34)) + [39]
+
+
+def test_stall_does_not_retrigger_while_gamma_is_held():
+    # window 4: windows end at ticks 3, 7, 11, 15, 19 and all are stalls; the hold of 15 ticks set at
+    # tick 3 runs out at tick 18, so the stalls at 7, 11 and 15 are not counted: triggers 3 and 19
+    p = stall_params(srm_stall_window=4)
+    _, trig, _ = _run([PUSHED] * 20, p, SrmState.initial(1, HERE), oscillating(20))
+    assert [k for k, t in enumerate(trig) if t] == [3, 19]
+
+
+def test_stall_window_starts_at_the_first_call_without_an_initial_position():
+    # SrmState.initial(1): the first call anchors (age 0), so the window ends one call later, at 20
+    p = stall_params()
+    _, trig, _ = _run([PUSHED] * (STALL_W + 1), p, SrmState.initial(1), oscillating(STALL_W + 1))
+    assert [k for k, t in enumerate(trig) if t] == [STALL_W]
+
+
+@pytest.mark.parametrize(
+    "step, stalls",
+    [
+        (0.1, False),  # v_max-like steady motion: 2.0 over the window
+        (0.01, False),  # slow but steady: 0.2 > 0.05
+        (0.002, True),  # a creep of 0.04 over the window is below stall_distance 0.05
+    ],
+)
+def test_stall_steady_motion_is_progress(step, stalls):
+    ticks = 3 * STALL_W
+    qs = [[step * (k + 1), 0.0] for k in range(ticks)]
+    _, trig, _ = _run([PUSHED] * ticks, stall_params(), SrmState.initial(1, HERE), qs)
+    if stalls:
+        assert trig[STALL_W - 1]
+    else:
+        assert not any(trig)
+
+
+def test_stall_needs_repulsion_in_the_window():
+    p = stall_params()
+    ticks = 3 * STALL_W
+    # the same oscillation without repulsion (e.g. a period-2 consensus wobble in free space): never
+    _, trig, _ = _run([UNPUSHED] * ticks, p, SrmState.initial(1, HERE), oscillating(ticks))
+    assert not any(trig)
+    # repulsion at a single tick (5) of the first window is enough for that window, and it does not
+    # carry over into the second and third windows
+    seq = [PUSHED if k == 5 else UNPUSHED for k in range(ticks)]
+    _, trig, _ = _run(seq, p, SrmState.initial(1, HERE), oscillating(ticks))
+    assert [k for k, t in enumerate(trig) if t] == [STALL_W - 1]
+
+
+@pytest.mark.parametrize(
+    "goal_x, stalls",
+    [
+        (0.01, False),  # near its goal: goal force 0.01 < stall_goal_force 0.05
+        (0.04, False),
+        (0.06, True),
+    ],
+)
+def test_stall_needs_a_goal_force_far_from_the_goal(goal_x, stalls):
+    # repulsion half the goal force: never a force-detector local minimum
+    pair = (arr([[goal_x, 0.0]]), arr([[-goal_x / 2, 0.0]]))
+    p = stall_params()
+    assert not local_minimum(*pair, p)[0]
+    _, trig, _ = _run([pair] * STALL_W, p, SrmState.initial(1, HERE), oscillating(STALL_W))
+    assert trig == [False] * (STALL_W - 1) + [stalls]
+
+
+def test_stall_is_per_agent_in_a_batch():
+    # agent 0 oscillates, agent 1 moves steadily, both pushed: only agent 0 triggers
+    p = stall_params()
+    state = SrmState.initial(2, arr([[0.0, 0.0], [5.0, 5.0]]))
+    goal, rep = arr([[1.0, 0.0], [1.0, 0.0]]), arr([[-0.5, 0.0], [-0.5, 0.0]])
+    fired = []
+    for k in range(STALL_W):
+        q = arr([[0.1 if k % 2 == 0 else 0.0, 0.0], [5.0 + 0.05 * (k + 1), 5.0]])
+        _, state, t = stress_response(q, goal, rep, state, p)
+        fired.append(t.tolist())
+    assert fired[-1] == [True, False]
+    assert not any(any(f) for f in fired[:-1])
+
+
 def test_srm_gamma_enters_the_leader_command():
     # leader at (0,0), target (2,0), gamma 0.25: goal = 0.25 * (2, 0) = (0.5, 0).
     # obstacle (0.5, 0): f = (-4, 0); mu = 0.125 -> mu f = (-0.5, 0): resultant exactly 0 -> LMP.
@@ -587,18 +730,25 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
 def test_batch_equals_single_agent_bit_for_bit(seed):
     rng = np.random.default_rng(seed)
     b = int(rng.integers(2, 9))
-    # a generous LMP condition so that SRM triggers and holds are exercised too
+    # even seeds: the stall detector does the triggering (any motion is "no progress", force
+    # condition strict); odd seeds: a generous force condition does.  Short holds so both
+    # triggers and holds are exercised.
+    stall_seed = seed % 2 == 0
     p = params(
         epsilon=0.3, gamma=0.07, kappa=0.13, mu=0.11, k_r=1.3, rho_m=1.1, rho_a=0.7, v_max=0.37,
-        srm_force_ratio=0.95, srm_window=1 + seed % 2, srm_hold=3, srm_magnitude=0.4,
+        srm_force_ratio=0.01 if stall_seed else 0.95, srm_window=1 + (seed // 2) % 2, srm_hold=3, srm_magnitude=0.4,
+        srm_stall_window=2 + seed % 3, srm_stall_distance=10.0 if stall_seed else 0.05, srm_stall_goal_force=0.05,
     )
     batch_state = SrmState(
         rng.integers(0, 3, size=b).astype(I64),
         rng.integers(0, 3, size=b).astype(I64),
         rng.normal(size=(b, 2)),
+        rng.uniform(-2.0, 2.0, size=(b, 2)),
+        rng.integers(-1, 3, size=b).astype(I64),  # includes -1: anchor not set yet
+        rng.random(b) < 0.5,
     )
     single_states = [batch_state.take(np.array([i])) for i in range(b)]
-    triggers = active = 0
+    triggers = active = stall_triggers = 0
     for _tick in range(40):
         inp = _random_tick(rng, b)
         out = licm_commands(inp, batch_state, p)
@@ -606,14 +756,18 @@ def test_batch_equals_single_agent_bit_for_bit(seed):
             one = licm_commands(_single(inp, i), single_states[i], p)
             for name in ("u", "goal", "repulsive", "triggered", "srm_active"):
                 assert _same_bits(getattr(out, name)[i : i + 1], getattr(one, name)), (name, i)
-            for name in ("stuck", "hold", "direction"):
+            for name in ("stuck", "hold", "direction", "anchor", "age", "repelled"):
                 assert _same_bits(getattr(out.srm, name)[i : i + 1], getattr(one.srm, name)), (name, i)
             single_states[i] = one.srm
         batch_state = out.srm
         triggers += int(out.triggered.sum())
         active += int(out.srm_active.sum())
-    # the random ticks really exercised the SRM branch
+        # a trigger at a tick without a force local minimum came from the stall detector
+        stall_triggers += int((out.triggered & ~local_minimum(out.goal, out.repulsive, p)).sum())
+    # the random ticks really exercised the SRM branch (and, on even seeds, the stall detector)
     assert triggers > 0 and active > 0
+    if stall_seed:
+        assert stall_triggers > 0
 
 
 def test_batch_equals_single_with_agents_without_rows():
