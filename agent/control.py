@@ -211,8 +211,8 @@ def stress_response(
 
     - force: the LMP condition (:func:`local_minimum`) holds ``srm_window`` ticks in a row;
     - stall: over a window of ``srm_stall_window`` ticks the agent moved less than
-      ``srm_stall_distance`` (net) while repulsion acted and the goal force stayed above
-      ``srm_stall_goal_force`` - this catches the period-2 oscillation that a discrete-time APF
+      ``srm_stall_distance`` (net), repulsion acted at some tick of it, and at the window's end
+      the goal force is above ``srm_stall_goal_force`` - this catches the period-2 oscillation that a discrete-time APF
       falls into in front of an obstacle, where the resultant never gets small.
 
     Gamma then stays on for ``srm_hold`` ticks in a fixed direction - the goal force turned +90

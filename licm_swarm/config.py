@@ -286,7 +286,8 @@ class Scenario(_Section):
 # loading
 
 
-def _format_validation_error(err: ValidationError) -> str:
+def format_validation_error(err: ValidationError) -> str:
+    """The first problem of a validation error as ``field.path: message``."""
     first = err.errors()[0]
     loc = ".".join(str(p) for p in first["loc"])
     msg = first["msg"]
@@ -350,7 +351,7 @@ def validate(data: dict[str, Any], source: str = "config") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(f"{source}: {_format_validation_error(err)}") from None
+        raise ConfigError(f"{source}: {format_validation_error(err)}") from None
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:

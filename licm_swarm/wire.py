@@ -17,14 +17,15 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, Valida
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 1 << 20  # 1 MiB: no legitimate message comes near it
 MAX_AGENTS = 100_000
-RUN_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+AGENT_ID_PATTERN = re.compile(r"[1-9][0-9]{0,5}")  # ASCII only, no leading zero, at most MAX_AGENTS
 
 # ------------------------------------------------------------------------------------------------
 # key space
 
 
 def check_run_id(run_id: str) -> str:
-    if not RUN_ID_PATTERN.match(run_id):
+    if not RUN_ID_PATTERN.fullmatch(run_id):
         raise ValueError(f"run id {run_id!r}: use 1-64 letters, digits, '-' or '_'")
     return run_id
 
@@ -93,14 +94,14 @@ class Keys:
         if not key.startswith(head):
             return None
         rest = key[len(head) :].split("/")
-        if len(rest) != 2 or not rest[0].isdigit():
+        if len(rest) != 2 or not AGENT_ID_PATTERN.fullmatch(rest[0]):
             return None
         return int(rest[0]), rest[1]
 
     def parse_alive_agent(self, key: str) -> int | None:
         head = f"{self.prefix}/alive/agent/"
         tail = key[len(head) :] if key.startswith(head) else ""
-        return int(tail) if tail.isdigit() else None
+        return int(tail) if AGENT_ID_PATTERN.fullmatch(tail) else None
 
 
 # ------------------------------------------------------------------------------------------------

@@ -13,11 +13,20 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from licm_swarm.config import ConfigError, FaultConfig
+from pydantic import ValidationError
+
+from licm_swarm.config import ConfigError, FaultConfig, format_validation_error
 
 _KILL = re.compile(r"^(leader|\d+)@(\d+)$")
 _FREEZE = re.compile(r"^(leader|\d+)@(\d+):(\d+(?:\.\d+)?)s$")
 _WINDOW = re.compile(r"^(\d+(?:\.\d+)?)(?:@(\d+)(?::(\d+))?)?$")
+
+
+def _fault(flag: str, text: str, **fields: object) -> FaultConfig:
+    try:
+        return FaultConfig(**fields)
+    except ValidationError as err:
+        raise ConfigError(f"{flag} {text!r}: {format_validation_error(err)}") from None
 
 
 def parse_kill(text: str, restart_after: int | None) -> FaultConfig:
@@ -25,7 +34,7 @@ def parse_kill(text: str, restart_after: int | None) -> FaultConfig:
     m = _KILL.match(text.strip())
     if not m:
         raise ConfigError(f"--kill {text!r}: expected ID@TICK or leader@TICK, e.g. 2@300")
-    return FaultConfig(kind="crash", target=m.group(1), start=int(m.group(2)), restart_after=restart_after)
+    return _fault("--kill", text, kind="crash", target=m.group(1), start=int(m.group(2)), restart_after=restart_after)
 
 
 def parse_freeze(text: str) -> FaultConfig:
@@ -33,7 +42,7 @@ def parse_freeze(text: str) -> FaultConfig:
     m = _FREEZE.match(text.strip())
     if not m:
         raise ConfigError(f"--freeze {text!r}: expected ID@TICK:SECONDSs, e.g. 3@100:2s")
-    return FaultConfig(kind="freeze", target=m.group(1), start=int(m.group(2)), duration_s=float(m.group(3)))
+    return _fault("--freeze", text, kind="freeze", target=m.group(1), start=int(m.group(2)), duration_s=float(m.group(3)))
 
 
 def parse_window(flag: str, text: str) -> tuple[float, int, int | None]:
@@ -54,25 +63,28 @@ def cli_faults(
         value, start, end = parse_window("--delay", delay or "0")
         if value != int(value):
             raise ConfigError(f"--delay {delay!r}: ticks are whole numbers")
-        out.append(FaultConfig(kind="delay", ticks=int(value), jitter=jitter, start=start, end=end))
+        out.append(_fault("--delay", delay or "0", kind="delay", ticks=int(value), jitter=jitter, start=start, end=end))
     if loss is not None:
         p, start, end = parse_window("--loss", loss)
         if not 0 <= p <= 1:
             raise ConfigError(f"--loss {loss!r}: a probability in [0, 1]")
-        out.append(FaultConfig(kind="loss", p=p, start=start, end=end))
+        out.append(_fault("--loss", loss, kind="loss", p=p, start=start, end=end))
     if burst is not None:
         p, start, end = parse_window("--burst", burst)
         if not 0 < p < 1:
             raise ConfigError(f"--burst {burst!r}: the mean loss rate, in (0, 1)")
-        # Gilbert-Elliott with a lossless good state, a lossy bad state and mean burst length 4 ticks
-        p_bg = 0.25
-        out.append(FaultConfig(kind="burst", p_good_bad=p * p_bg / (1 - p), p_bad_good=p_bg, loss_bad=1.0, start=start, end=end))
+        # Gilbert-Elliott with a lossless good state and a lossy bad state; the stationary share of
+        # the bad state, p_gb / (p_gb + p_bg), is the mean loss rate p; mean burst 4 ticks where
+        # that is possible (p <= 0.8), longer bursts above
+        p_bg = min(0.25, 1.0 - p)
+        p_gb = min(1.0, p * p_bg / (1.0 - p))
+        out.append(_fault("--burst", burst, kind="burst", p_good_bad=p_gb, p_bad_good=p_bg, loss_bad=1.0, start=start, end=end))
     for text in partitions:
         try:
             ids, window = text.split("@", 1) if "@" in text else (text, "0")
             start, _, end = window.partition(":")
             agents = [int(a) for a in ids.split(",") if a]
-            out.append(FaultConfig(kind="partition", agents=agents, start=int(start), end=int(end) if end else None))
+            out.append(_fault("--partition", text, kind="partition", agents=agents, start=int(start), end=int(end) if end else None))
         except ValueError:
             raise ConfigError(f"--partition {text!r}: expected IDS@START:END, e.g. 1,2@100:200") from None
     out += [parse_kill(k, restart_after) for k in kills]

@@ -26,13 +26,17 @@ COLUMNS = ["loss", "delay", "complete", "arrived", "arrival_tick", "ticks", "fin
            "incidental_loss", "measured_loss_rate", "run_dir"]
 
 
-def parse_grid(flag: str, text: str, kind: Callable[[str], float]) -> list:
+def parse_grid(flag: str, text: str, kind: Callable[[str], float], upper: float = float("inf")) -> list:
+    """Comma-separated values, each finite, >= 0 and <= ``upper``."""
     try:
         values = [kind(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ConfigError(f"{flag} {text!r}: expected comma-separated numbers") from None
     if not values:
         raise ConfigError(f"{flag}: no values")
+    bad = [v for v in values if not (v == v and 0 <= v < float("inf") and v <= upper)]
+    if bad:
+        raise ConfigError(f"{flag} {text!r}: {bad[0]} is out of range")
     return values
 
 

@@ -155,10 +155,13 @@ class LinkConditions:
         keep = np.ones((n, n))  # probability a message survives
         delay = np.full((n, n), self.base_delay, dtype=np.int64)
         keep *= 1.0 - self.base_loss
-        jitter_draw = self.rng.random((n, n))  # one draw per link per tick, whatever is active
+        # one draw per link per tick for the base jitter and one per fault, whatever is active, so
+        # the random stream does not depend on the schedule and the jitters are independent
+        base_draw = self.rng.random((n, n))
         if self.base_jitter:
-            delay += np.floor(jitter_draw * (self.base_jitter + 1)).astype(np.int64)
+            delay += np.floor(base_draw * (self.base_jitter + 1)).astype(np.int64)
         for f, mask, bad in zip(self.faults, self.masks, self.bad):
+            jitter_draw = self.rng.random((n, n))
             if f.kind == "burst":  # the two-state chain runs for the whole run, acting inside the window
                 flip = self.rng.random((n, n))
                 bad[:] = np.where(bad, flip >= f.p_bad_good, flip < f.p_good_bad)

@@ -299,6 +299,17 @@ def test_delay_fault_with_jitter_stays_in_range_and_open_ended_window():
     assert seen == {2, 3, 4}
 
 
+def test_fault_jitter_is_independent_of_the_base_jitter():
+    # base channel jitter 0..2 plus a delay fault's jitter 0..2: two independent uniform extras,
+    # so every total 0..4 occurs (with one shared random draw only 0, 2 and 4 could)
+    lc = conditions(3, [FaultConfig(kind="delay", jitter=2)], jitter=2, seed=0)
+    off = ~np.eye(3, dtype=bool)
+    seen = set()
+    for tick in range(300):
+        seen |= set(lc.at(tick)[1][off].tolist())
+    assert seen == {0, 1, 2, 3, 4}
+
+
 @pytest.mark.parametrize(
     "ms, rate_hz, ticks",
     [
