@@ -17,6 +17,7 @@ follower's command (16).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -315,6 +316,8 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
     """
     q = inputs.q
     n = len(q)
+    if n == 1:
+        return _one_agent_commands(inputs, state, params)
     c = consensus(n, inputs.nbr_owner, q[inputs.nbr_owner], inputs.nbr_q, inputs.nbr_offset_diff)
     f = repulsion(n, inputs.obs_owner, q[inputs.obs_owner], inputs.obs_q, params.rho_m, params.k_r) + repulsion(
         n, inputs.agent_owner, q[inputs.agent_owner], inputs.agent_q, params.rho_a, params.k_r
@@ -325,3 +328,103 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
     gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
     u = saturate(goal + repulsive + gamma, params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive)
+
+
+def _row_sums(rows_x: list[float], rows_y: list[float]) -> tuple[float, float]:
+    """Sequential sums from 0.0, exactly as :func:`scatter_sum` adds one agent's rows."""
+    sx = sy = 0.0
+    for x, y in zip(rows_x, rows_y):
+        sx += x
+        sy += y
+    return sx, sy
+
+
+def _repulsion_one(qx: float, qy: float, sources: FloatArray, action_range: float, k_r: float) -> tuple[float, float]:
+    """:func:`repulsion` for one agent, operation for operation (inactive rows add +-0.0 too)."""
+    xs, ys = [], []
+    for sx, sy in sources.tolist():
+        ax, ay = qx - sx, qy - sy
+        rho = math.sqrt(ax * ax + ay * ay)
+        if rho <= action_range and rho > 0.0:
+            factor = (k_r * (1.0 / rho - 1.0 / action_range) / (rho * rho)) / rho
+        else:
+            factor = 0.0 / 1.0
+        xs.append(ax * factor)
+        ys.append(ay * factor)
+    return _row_sums(xs, ys)
+
+
+def _norm(x: float, y: float) -> float:
+    return math.sqrt(x * x + y * y)
+
+
+def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) -> ControlOutputs:
+    """:func:`licm_commands` for a batch of one, in plain floats.
+
+    At B = 1 numpy's per-call overhead is ten times the arithmetic, and an agent process decides
+    for one agent per tick.  Every operation below is the batch path's, in the same order, on IEEE
+    doubles (+, -, *, / and sqrt are correctly rounded in both), so the results are bit-identical
+    to the batch path's row - a unit test checks this on random inputs.
+    """
+    qx, qy = (float(v) for v in inputs.q[0])
+    # consensus, eq. (12)
+    xs, ys = [], []
+    for (ox, oy), (dx, dy) in zip(inputs.nbr_q.tolist(), inputs.nbr_offset_diff.tolist()):
+        xs.append((ox - qx) - dx)
+        ys.append((oy - qy) - dy)
+    cx, cy = _row_sums(xs, ys)
+    # repulsion, eq. (7) and (14): obstacles, then other agents
+    fox, foy = _repulsion_one(qx, qy, inputs.obs_q, p.rho_m, p.k_r)
+    fax, fay = _repulsion_one(qx, qy, inputs.agent_q, p.rho_a, p.k_r)
+    fx, fy = fox + fax, foy + fay
+    if bool(inputs.is_leader[0]):
+        tx, ty = (float(v) for v in inputs.target)
+        gx, gy = p.gamma * (tx - qx) + p.kappa * cx, p.gamma * (ty - qy) + p.kappa * cy
+    else:
+        gx, gy = p.epsilon * cx, p.epsilon * cy
+    rx, ry = p.mu * fx, p.mu * fy
+    # stress response, eq. (9)
+    stuck, hold, age = int(state.stuck[0]), int(state.hold[0]), int(state.age[0])
+    (dirx, diry), (anx, any_) = state.direction[0].tolist(), state.anchor[0].tolist()
+    repelled = bool(state.repelled[0])
+    triggered = False
+    if p.srm_enabled:
+        goal_norm = _norm(gx, gy)
+        lmp = _norm(rx, ry) > 0.0 and goal_norm > p.srm_min_goal_force and _norm(gx + rx, gy + ry) < p.srm_force_ratio * goal_norm
+        stuck = stuck + 1 if lmp else 0
+        if age < 0:
+            anx, any_, age, repelled = qx, qy, 0, False
+        else:
+            age += 1
+        repelled = repelled or _norm(rx, ry) > 0.0
+        window_end = age >= p.srm_stall_window
+        stalled = window_end and repelled and goal_norm > p.srm_stall_goal_force and _norm(qx - anx, qy - any_) < p.srm_stall_distance
+        if window_end:
+            anx, any_, age, repelled = qx, qy, 0, False
+        hold = max(hold - 1, 0)
+        triggered = (stuck >= p.srm_window or stalled) and hold == 0
+        if triggered:
+            denom = goal_norm if goal_norm > 0 else 1.0
+            dirx, diry = -gy / denom, gx / denom
+            hold, stuck = p.srm_hold, 0
+        gamx, gamy = (p.srm_magnitude * dirx, p.srm_magnitude * diry) if hold > 0 else (0.0, 0.0)
+        new_state = SrmState(
+            np.array([stuck], dtype=np.int64), np.array([hold], dtype=np.int64), np.array([[dirx, diry]]),
+            np.array([[anx, any_]]), np.array([age], dtype=np.int64), np.array([repelled]),
+        )
+    else:
+        gamx = gamy = 0.0
+        new_state = state
+    # saturation
+    ux, uy = (gx + rx) + gamx, (gy + ry) + gamy
+    if not (math.isfinite(ux) and math.isfinite(uy)):
+        ux = uy = 0.0
+    largest = max(abs(ux), abs(uy))
+    if largest > 1e150:
+        ux, uy = ux / largest, uy / largest
+    speed = _norm(ux, uy)
+    scale = p.v_max / speed if speed > p.v_max else 1.0
+    u = np.array([[ux * scale, uy * scale]])
+    return ControlOutputs(
+        u, new_state, np.array([triggered]), np.array([int(new_state.hold[0]) > 0]), np.array([[gx, gy]]), np.array([[rx, ry]])
+    )
