@@ -364,7 +364,7 @@ class Supervisor:
                 "world": status.get("world_rejects") or (self.last_telemetry.world_rejects if self.last_telemetry else 0),
                 "agents": self.last_telemetry.agent_rejects if self.last_telemetry else 0,
             },
-            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers")},
+            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms")},
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,

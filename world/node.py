@@ -135,7 +135,6 @@ class World:
         self._alive_lock = threading.Lock()
         self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
         self.running = False
-        self.obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
 
     # -- callbacks (tiny) ------------------------------------------------------------------------
     def _on_ctl(self, sample: zenoh.Sample) -> None:
@@ -192,19 +191,29 @@ class World:
                 self._status("agent_up" if up else "agent_down", agent=agent, tick=tick, wall=wall)
 
     # -- sensing -------------------------------------------------------------------------------
-    def sensed_obstacles(self, q_i: np.ndarray, bodies: np.ndarray) -> list[list[float]]:
-        """Obstacles within ``sensing_range`` of ``q_i``, in obstacle-index order, then the bodies
-        of dead agents (they stay where they stopped and are obstacles for the others), by id."""
+    def sensed_obstacles(self, alive: np.ndarray, bodies: np.ndarray) -> dict[int, list[list[float]]]:
+        """Per live agent: the obstacles within ``sensing_range``, in obstacle-index order, then
+        the bodies of dead agents (they stay where they stopped and are obstacles for the
+        others), by id.  One vectorised distance test per tick (k-d tree candidates when the
+        obstacle field is large)."""
         r = self.scenario.limits.sensing_range
-        out = []
-        if self.obstacle_tree is not None:
-            obs = self.form.obstacles
-            for j in sorted(self.obstacle_tree.query_ball_point(q_i, r * (1 + 1e-9))):
-                if physics.within_range(q_i[None], obs[j][None], r)[0]:
-                    out.append([float(obs[j, 0]), float(obs[j, 1])])
-        for j in bodies:
-            if physics.within_range(q_i[None], self.q[j][None], r)[0]:
-                out.append([float(self.q[j, 0]), float(self.q[j, 1])])
+        live = np.flatnonzero(alive)
+        sources = np.concatenate([self.form.obstacles, self.q[bodies]]) if len(bodies) else self.form.obstacles
+        out: dict[int, list[list[float]]] = {int(i): [] for i in live}
+        if len(sources) == 0 or len(live) == 0:
+            return out
+        if len(live) * len(sources) <= 200_000:
+            close = physics.within_range(self.q[live][:, None, :], sources[None, :, :], r)
+            rows, cols = np.nonzero(close)
+        else:
+            tree = cKDTree(sources)
+            pairs = cKDTree(self.q[live]).sparse_distance_matrix(tree, r * (1 + 1e-9), output_type="ndarray")
+            keep = physics.within_range(self.q[live][pairs["i"]], sources[pairs["j"]], r)
+            order = np.lexsort((pairs["j"][keep], pairs["i"][keep]))
+            rows, cols = pairs["i"][keep][order], pairs["j"][keep][order]
+        points = sources.tolist()
+        for a, j in zip(live[rows].tolist(), cols.tolist()):
+            out[a].append(points[j])
         return out
 
     # -- the run ---------------------------------------------------------------------------------
@@ -267,6 +276,9 @@ class World:
         reason = ""
         overruns = 0
         late_cmds = 0
+        # where a tick's time goes: publish states, wait for poses, relay, publish rx, wait for
+        # commands, bookkeeping + telemetry + integration
+        phase_s = np.zeros(6)
         while True:
             t0 = time.monotonic()
             self._apply_membership(tick)
@@ -279,11 +291,13 @@ class World:
             live = {i + 1 for i in np.flatnonzero(alive)}
             # 1. localisation and sensing
             self.inbox.open("pose", tick, live)
+            sensed = self.sensed_obstacles(alive, bodies)
             for i in np.flatnonzero(alive):
                 self.pub_state[i].put(
                     wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": tick,
-                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": self.sensed_obstacles(self.q[i], bodies)})
+                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": sensed[int(i)]})
                 )
+            t1 = time.monotonic()
             # 2. pose broadcasts through the channel
             poses = self.inbox.wait(t0 + (0.45 * period if realtime else deadline_s))
             broadcasts = [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items()) if a in live]
@@ -292,9 +306,11 @@ class World:
             for b in broadcasts:
                 uplink_gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
                 self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
+            t2 = time.monotonic()
             loss, delay = conditions.at(tick)
             result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, delay)
             due = self.channel.due(tick)
+            t3 = time.monotonic()
             # 3. deliveries
             self.inbox.open("cmd", tick, live & set(poses))
             sent_rx: dict[int, dict[tuple[int, int], int]] = {}
@@ -305,9 +321,11 @@ class World:
                     wire.encode_raw({"v": 1, "kind": "rx", "id": int(i) + 1, "k": tick,
                                      "poses": [[b.sender + 1, b.tick, b.seq, b.q[0], b.q[1]] for b in items]})
                 )
+            t4 = time.monotonic()
             # 4. commands (zero-order hold for the missing ones)
             cmd_until = t0 + 0.95 * period if realtime else time.monotonic() + deadline_s
             cmds = self.inbox.wait(cmd_until)
+            t5 = time.monotonic()
             delivered = np.zeros((n, n), dtype=np.uint8)
             age = np.full((n, n), -1, dtype=np.int32)
             triggered = np.zeros(n, dtype=bool)
@@ -337,6 +355,7 @@ class World:
             # 5. telemetry, then integrate
             self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
+            phase_s += np.diff([t0, t1, t2, t3, t4, t5, time.monotonic()])
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
@@ -365,6 +384,7 @@ class World:
             real_time_factor=(tick * period / wall) if (realtime and wall > 0) else None, overruns=overruns,
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=sim_time,
+            phase_ms=dict(zip(("state", "wait_pose", "relay", "rx", "wait_cmd", "finish"), (phase_s / max(tick, 1) * 1e3).round(4).tolist())),
         )
         # stay until the supervisor has everything and says stop (bounded): our token going away
         # must not race the last telemetry on its way to the supervisor

@@ -61,28 +61,39 @@ def proximity(
     n = len(q)
     obstacle_hits: list[tuple[int, int, float]] = []
     agent_hits: list[tuple[int, int, float]] = []
-    min_obs = float("inf")
+    min_obs = min_agent = float("inf")
+    small = n * max(n, len(obstacles)) <= 4096  # brute force beats building trees for a few agents
     if len(obstacles):
-        tree = obstacle_tree if obstacle_tree is not None else cKDTree(obstacles)
-        dist, idx = tree.query(q, k=1)
-        min_obs = float(np.min(dist))
         limit = agent_radius + obstacle_radius
-        for i in np.flatnonzero(dist < limit):
-            for j in tree.query_ball_point(q[i], limit):
-                d = float(norm2(q[i] - obstacles[j]))
-                if d < limit:
-                    obstacle_hits.append((int(i), int(j), d))
-    min_agent = float("inf")
+        if small:
+            d_all = norm2(q[:, None, :] - obstacles[None, :, :])
+            min_obs = float(d_all.min())
+            obstacle_hits = [(int(i), int(j), float(d_all[i, j])) for i, j in zip(*np.nonzero(d_all < limit))]
+        else:
+            tree = obstacle_tree if obstacle_tree is not None else cKDTree(obstacles)
+            dist, _ = tree.query(q, k=1)
+            min_obs = float(np.min(dist))
+            for i in np.flatnonzero(dist < limit):
+                for j in sorted(tree.query_ball_point(q[i], limit)):
+                    d = float(norm2(q[i] - obstacles[j]))
+                    if d < limit:
+                        obstacle_hits.append((int(i), int(j), d))
     if n > 1:
-        agent_tree = cKDTree(q)
-        dist, _ = agent_tree.query(q, k=2)
-        min_agent = float(np.min(dist[:, 1]))
         limit = 2.0 * agent_radius
-        if min_agent < limit:
-            for i, j in sorted(agent_tree.query_pairs(limit)):
-                d = float(norm2(q[i] - q[j]))
-                if d < limit:
-                    agent_hits.append((int(i), int(j), d))
+        if small:
+            d_all = norm2(q[:, None, :] - q[None, :, :])
+            upper = np.triu(np.ones((n, n), dtype=bool), k=1)
+            min_agent = float(d_all[upper].min())
+            agent_hits = [(int(i), int(j), float(d_all[i, j])) for i, j in zip(*np.nonzero((d_all < limit) & upper))]
+        else:
+            agent_tree = cKDTree(q)
+            dist, _ = agent_tree.query(q, k=2)
+            min_agent = float(np.min(dist[:, 1]))
+            if min_agent < limit:
+                for i, j in sorted(agent_tree.query_pairs(limit)):
+                    d = float(norm2(q[i] - q[j]))
+                    if d < limit:
+                        agent_hits.append((int(i), int(j), d))
     return Proximity(min_obs, min_agent, obstacle_hits, agent_hits)
 
 
