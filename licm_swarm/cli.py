@@ -291,7 +291,7 @@ def sweep(
 
     scenario = load_scenario(shape, config, agents, set_)
     try:
-        losses, delays = parse_grid("--loss", loss, float), parse_grid("--delay", delay, int)
+        losses, delays = parse_grid("--loss", loss, float, upper=1.0), parse_grid("--delay", delay, int)
     except ConfigError as exc:
         fail(str(exc))
     raise typer.Exit(run_sweep(scenario, losses, delays, out, parallel))
@@ -309,6 +309,24 @@ def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory.")]) -> N
             typer.echo(str(path))
     except (OSError, ValueError, KeyError) as exc:
         fail(f"{run_dir}: cannot plot: {exc}")
+
+
+@app.command()
+def compose(
+    shape: ShapeOpt = None,
+    agents: AgentsOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    image: Annotated[str, typer.Option("--image", help="Image of every service (the world's service builds it).")] = "licm-swarm:latest",
+    port: Annotated[int, typer.Option("--port", min=1, max=65535, help="Port of the world's Zenoh router.")] = 7447,
+    run_id: Annotated[Optional[str], typer.Option("--run-id", help="Default LICM_RUN_ID in the file (default: the scenario's name).")] = None,
+) -> None:
+    """Print a docker-compose file for the scenario: the world as router, one service per agent, a supervisor."""
+    from licm_swarm.supervisor.compose import compose_yaml
+
+    _check_run_id(run_id)
+    scenario = load_scenario(shape, config, agents, set_)
+    typer.echo(compose_yaml(scenario, shape, agents, None if config is None else str(config), set_, image, port, run_id), nl=False)
 
 
 def main() -> None:

@@ -251,13 +251,16 @@ class Supervisor:
         finally:
             # no orphans: whatever happened, every child is stopped before we write the results
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second signal must not lose the results
             self.faults.resume_all()
             stop_children(self.children, session, self.keys)
             if session is not None:
                 session.close()
+        try:
+            return self._finish(writer, links, reason, status)
+        finally:
             for s, h in previous.items():
                 signal.signal(s, h)
-        return self._finish(writer, links, reason, status)
 
     def _record(self, session: zenoh.Session, writer: RunWriter, links: LinkStats, t_up: float) -> tuple[str, dict]:
         """Start the run and record telemetry until the world says it is done."""
