@@ -1,10 +1,11 @@
 """The agent process: one agent of the formation, deciding from received information only.
 
-It answers the world's two messages of every tick:
-
-- ``state(k)`` (own pose from localisation, sensed obstacles) -> publishes its pose broadcast ``pose(k)``;
-- ``rx(k)`` (the broadcasts the radio delivered) -> updates its neighbour table, computes its
-  command with :func:`licm_swarm.agent.control.licm_commands` (one agent, ``B = 1``) and publishes ``cmd(k)``.
+It answers the world's message of every tick, ``rx(k)`` (its own pose from localisation, the
+obstacles it senses and the pose broadcasts the radio delivered): it updates its neighbour table,
+computes its command with :func:`licm_swarm.agent.control.licm_commands` (one agent, ``B = 1``)
+and publishes ``cmd(k)``, which also carries its pose broadcast for tick ``k + 1`` - the pose the
+command leads to, by the world's own integration function.  Tick 0 starts with ``state(0)``,
+answered by the first broadcast ``pose(0)``.
 
 A neighbour whose latest pose is older than ``channel.stale_after`` ticks is dropped.  Every
 payload is validated; a bad one is counted and ignored.  The work is small, so it runs in the
@@ -26,6 +27,7 @@ import zenoh
 
 from licm_swarm import wire
 from licm_swarm.formation import Formation
+from licm_swarm.world import physics
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import become_supervised_child
@@ -50,6 +52,8 @@ class AgentBrain:
         self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
         self.srm = SrmState.initial(1)
         self.tick = -1
+        self.answered = -1  # last tick this agent sent a command for
+        self.dt = scenario.limits.dt
         self.q = np.zeros((1, 2))
         self.obs = np.zeros((0, 2))
         self.seq = 0
@@ -71,21 +75,24 @@ class AgentBrain:
                 self.table.pop(j, None)  # its messages stopped: drop it now, not after stale_after
 
     def on_state(self, msg: wire.StateMsg) -> dict | None:
-        """New tick: remember pose and sensed obstacles, return the pose broadcast to publish."""
-        if msg.k <= self.tick:
+        """Tick 0 only: remember the first pose and return the first pose broadcast."""
+        if msg.k <= self.tick or self.answered >= 0:
             self.rejects["old_tick"] += 1
             return None
         self.tick = msg.k
         self.q = np.array([msg.q], dtype=float)
-        self.obs = np.array(msg.obs, dtype=float).reshape(-1, 2)
         self.seq += 1
         return {"v": 1, "kind": "pose", "id": self.id, "k": msg.k, "seq": self.seq, "q": list(msg.q), "t": time.time()}
 
     def on_rx(self, msg: wire.RxMsg) -> dict | None:
-        """Deliveries for the current tick: update the table and return the command to publish."""
-        if msg.k != self.tick:
-            self.rejects["wrong_tick"] += 1
+        """One tick: own pose, sensed obstacles and deliveries in; the command out, carrying the
+        pose broadcast for the next tick (the pose this command leads to)."""
+        if msg.k <= self.answered:
+            self.rejects["old_tick"] += 1
             return None
+        self.tick = self.answered = msg.k
+        self.q = np.array([msg.q], dtype=float)
+        self.obs = np.array(msg.obs, dtype=float).reshape(-1, 2)
         used = []
         for sender, k, seq, x, y in msg.poses:
             j = sender - 1
@@ -98,8 +105,11 @@ class AgentBrain:
         out = licm_commands(self.inputs(), self.srm, self.params)
         self.srm = out.srm
         u = out.u[0]
+        after = physics.step(self.q, out.u, self.dt, self.params.v_max)[0]
+        self.seq += 1
         return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [float(u[0]), float(u[1])],
-                "srm": bool(out.srm_active[0]), "trig": bool(out.triggered[0]), "rx": used, "rej": int(sum(self.rejects.values()))}
+                "srm": bool(out.srm_active[0]), "trig": bool(out.triggered[0]), "rx": used, "rej": int(sum(self.rejects.values())),
+                "next": [self.seq, float(after[0]), float(after[1]), time.time()]}
 
     def inputs(self) -> ControlInputs:
         """What this agent knows now, as a batch of one (rows ordered by sender id)."""

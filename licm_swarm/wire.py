@@ -120,7 +120,7 @@ class _Msg(BaseModel):
 
 
 class StateMsg(_Msg):
-    """world -> agent: localisation and sensing at tick ``k``."""
+    """world -> agent, tick 0 only: localisation and sensing before the first broadcast."""
 
     kind: Literal["state"] = "state"
     id: AgentId
@@ -130,16 +130,19 @@ class StateMsg(_Msg):
 
 
 class RxMsg(_Msg):
-    """world -> agent: the pose broadcasts delivered to agent ``id`` for its tick-``k`` decision."""
+    """world -> agent, once per tick: the agent's pose and sensed obstacles at tick ``k`` and the
+    pose broadcasts delivered to it for its tick-``k`` decision, as [sender, tick, seq, x, y]."""
 
     kind: Literal["rx"] = "rx"
     id: AgentId
     k: Tick
+    q: Vec2
+    obs: list[Vec2] = Field(default_factory=list, max_length=10_000)
     poses: list[tuple[AgentId, Tick, Count, Finite, Finite]] = Field(default_factory=list, max_length=MAX_AGENTS)
 
 
 class PoseMsg(_Msg):
-    """agent -> world: the pose broadcast of agent ``id`` at tick ``k``."""
+    """agent -> world, tick 0 only: the first pose broadcast of agent ``id`` (later ones ride on ``cmd``)."""
 
     kind: Literal["pose"] = "pose"
     id: AgentId
@@ -160,6 +163,9 @@ class CmdMsg(_Msg):
     trig: StrictBool = False  # SRM triggered at this tick
     rx: list[tuple[AgentId, Count]] = Field(default_factory=list, max_length=MAX_AGENTS)  # (sender, seq) used
     rej: Count = 0  # messages this agent rejected so far
+    # the pose broadcast for tick k + 1 as [seq, x, y, send time]: the agent's own pose after this
+    # command, q[k] + dt sat(u[k]) - the world's integration, computed by the same function
+    next: tuple[Count, Finite, Finite, Finite] | None = None
 
 
 class CtlMsg(_Msg):

@@ -1,17 +1,23 @@
 """The world process: owns the truth, integrates motion, relays pose broadcasts through the radio.
 
-Per tick ``k`` (both clocks run the same two rounds):
+One message round per tick ``k`` (both clocks):
 
-1. publish ``state(k)`` to every live agent: its true pose and the obstacles it senses;
-2. collect the agents' ``pose(k)`` broadcasts; the channel decides who receives each one
-   (within ``rho_com`` at tick ``k``, then loss and delay);
-3. publish ``rx(k)`` to every live agent: the broadcasts due at tick ``k``;
-4. collect the agents' ``cmd(k)``; a missing command is held from the previous tick (zero-order hold);
-5. publish telemetry for tick ``k`` and integrate ``q[k+1] = q[k] + dt sat(u[k])``.
+1. the radio: the pose broadcasts made for tick ``k`` reach every agent within ``rho_com`` of the
+   sender at tick ``k`` (true positions), then through loss and delay (``world/channel.py``);
+2. publish ``rx(k)`` to every live agent: its true pose, the obstacles it senses and the
+   broadcasts due at tick ``k``;
+3. collect the agents' ``cmd(k)``; a missing command is held from the previous tick (zero-order
+   hold, up to ``clock.hold_limit`` ticks); each command carries the agent's broadcast for tick
+   ``k + 1`` - the pose the command leads to, computed with the world's own integration function;
+4. publish telemetry for tick ``k`` and integrate ``q[k+1] = q[k] + dt sat(u[k])``.
 
-``lockstep`` waits in steps 2 and 4 until every live agent has answered or the deadline passed
-(a frozen agent costs one deadline per tick: time only advances by answers or deadlines);
-``realtime`` runs steps 1-5 at a fixed rate and never waits past its phase of the period.
+Tick 0 starts with ``state(0)`` -> ``pose(0)`` for the first broadcasts.  With the ideal channel
+this is exactly the paper's synchronous model (and ``licm-swarm sim``): the broadcast made for
+tick ``k`` is the agent's pose at tick ``k``, and it is what its neighbours use at tick ``k``.
+
+``lockstep`` waits in step 3 until every live agent has answered or the deadline passed (a frozen
+agent costs one deadline per tick: time only advances by answers or deadlines); ``realtime`` runs
+at a fixed rate and waits at most to 95 % of the period.
 """
 
 from __future__ import annotations
@@ -246,21 +252,82 @@ class World:
     def _status(self, kind: str, **fields: object) -> None:
         self.pub_status.put(wire.encode_raw({"v": wire.SCHEMA_VERSION, "kind": kind, **fields}))
 
-    def _run_ticks(self) -> int:
-        n = self.form.n
+    def _wait_for_start(self) -> bool:
+        """Until the supervisor said start and every agent's token is up (bounded)."""
         deadline = time.monotonic() + self.startup_timeout
         while not (self.started.is_set() and self.alive.all()):
             if self.stop_requested.is_set():
                 self._status("done", reason="interrupted", ticks=0)
-                return 1
+                return False
             if time.monotonic() > deadline:
                 missing = [i + 1 for i in np.flatnonzero(~self.alive)]
                 self._status("error", reason=f"agents never came up: {missing}")
                 print(f"licm-swarm world: agents {missing} never came up", file=sys.stderr)
-                return 1
+                return False
             self._status("waiting", agents_up=int(self.alive.sum()), started=self.started.is_set())
             time.sleep(0.02)
+        return True
+
+    def _first_broadcasts(self, until: float) -> list[Broadcast]:
+        """Tick 0: send every agent its pose, collect the first pose broadcasts."""
+        alive = self.alive.copy()
+        self.inbox.open("pose", 0, {int(i) + 1 for i in np.flatnonzero(alive)})
+        for i in np.flatnonzero(alive):
+            self.pub_state[i].put(wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": 0,
+                                                   "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": []}))
+        poses = self.inbox.wait(until)
+        return [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items())]
+
+    def _sequence_gaps(self, broadcasts: list[Broadcast]) -> np.ndarray:
+        """Broadcasts that never reached the relay show as gaps in the sender's sequence numbers."""
+        gaps = np.zeros(self.form.n, dtype=np.int64)
+        for b in broadcasts:
+            gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
+            self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
+        return gaps
+
+    def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, dict[tuple[int, int], int]]:
+        """One message per live agent: its pose, what it senses, what the radio delivered.
+        Returns, per receiver, (sender, seq) -> sent tick of what it was given."""
+        sensed = self.sensed_obstacles(alive, bodies)
+        sent: dict[int, dict[tuple[int, int], int]] = {}
+        for i in np.flatnonzero(alive).tolist():
+            items = due.get(i, [])
+            sent[i] = {(b.sender, b.seq): b.tick for b in items}
+            self.pub_rx[i].put(wire.encode_raw({
+                "v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": [float(self.q[i, 0]), float(self.q[i, 1])],
+                "obs": sensed[i], "poses": [[b.sender + 1, b.tick, b.seq, b.q[0], b.q[1]] for b in items],
+            }))
+        return sent
+
+    def _apply_commands(self, tick: int, cmds: dict, alive: np.ndarray, sent: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Take the commands in (zero-order hold for the missing ones, see the caller) and count
+        the deliveries each receiver confirmed: (delivered, age) per link and who triggered SRM."""
+        n = self.form.n
+        delivered = np.zeros((n, n), dtype=np.uint8)
+        age = np.full((n, n), -1, dtype=np.int32)
+        triggered = np.zeros(n, dtype=bool)
+        for a, m in cmds.items():
+            i = a - 1
+            if not alive[i]:
+                continue
+            self.u_hold[i] = m.u
+            self.srm_active[i] = m.srm
+            triggered[i] = m.trig
+            self.agent_rejects[i] = m.rej
+            table = sent.get(i, {})
+            for sender1, seq in m.rx:
+                sent_tick = table.get((sender1 - 1, seq))
+                if sent_tick is not None:
+                    delivered[sender1 - 1, i] += 1
+                    age[sender1 - 1, i] = tick - sent_tick
+        return delivered, age, triggered
+
+    def _run_ticks(self) -> int:
+        if not self._wait_for_start():
+            return 1
         self._status("running")
+        n = self.form.n
         sc = self.scenario
         lim, clock = sc.limits, sc.clock
         realtime = clock.mode == "realtime"
@@ -270,15 +337,11 @@ class World:
                                     clock.rate_hz if realtime else None)
         self._apply_membership(-1)  # the start-up tokens are not membership changes
         self.running = True
-        t_start = time.monotonic()
-        next_tick = t_start
-        tick = 0
-        reason = ""
-        overruns = 0
-        late_cmds = 0
-        # where a tick's time goes: publish states, wait for poses, relay, publish rx, wait for
-        # commands, bookkeeping + telemetry + integration
-        phase_s = np.zeros(6)
+        t_start = next_tick = time.monotonic()
+        tick, reason, overruns, late_cmds = 0, "", 0, 0
+        # where a tick's time goes: relay, send, wait for the commands, the rest
+        phase_s = np.zeros(4)
+        broadcasts = self._first_broadcasts(t_start + (0.9 * period if realtime else deadline_s))
         while True:
             t0 = time.monotonic()
             self._apply_membership(tick)
@@ -287,62 +350,20 @@ class World:
             if leader is None:
                 reason = "leader lost: no live leader and failover is off" if self.ever_alive.any() else "no live agents"
                 break
-            bodies = np.flatnonzero(self.ever_alive & ~alive)
             live = {i + 1 for i in np.flatnonzero(alive)}
-            # 1. localisation and sensing
-            self.inbox.open("pose", tick, live)
-            sensed = self.sensed_obstacles(alive, bodies)
-            for i in np.flatnonzero(alive):
-                self.pub_state[i].put(
-                    wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": tick,
-                                     "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": sensed[int(i)]})
-                )
-            t1 = time.monotonic()
-            # 2. pose broadcasts through the channel
-            poses = self.inbox.wait(t0 + (0.45 * period if realtime else deadline_s))
-            broadcasts = [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items()) if a in live]
-            # broadcasts that never reached the relay show as gaps in the sender's sequence numbers
-            uplink_gaps = np.zeros(n, dtype=np.int64)
-            for b in broadcasts:
-                uplink_gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
-                self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
-            t2 = time.monotonic()
+            # the radio: tick-k broadcasts reach whoever is in range now, through loss and delay
+            broadcasts = [b for b in broadcasts if alive[b.sender]]
+            uplink_gaps = self._sequence_gaps(broadcasts)
             loss, delay = conditions.at(tick)
             result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, delay)
             due = self.channel.due(tick)
+            t1 = time.monotonic()
+            self.inbox.open("cmd", tick, live)
+            sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
+            t2 = time.monotonic()
+            cmds = self.inbox.wait(t0 + 0.95 * period if realtime else time.monotonic() + deadline_s)
             t3 = time.monotonic()
-            # 3. deliveries
-            self.inbox.open("cmd", tick, live & set(poses))
-            sent_rx: dict[int, dict[tuple[int, int], int]] = {}
-            for i in np.flatnonzero(alive):
-                items = due.get(int(i), [])
-                sent_rx[int(i)] = {(b.sender, b.seq): b.tick for b in items}
-                self.pub_rx[i].put(
-                    wire.encode_raw({"v": 1, "kind": "rx", "id": int(i) + 1, "k": tick,
-                                     "poses": [[b.sender + 1, b.tick, b.seq, b.q[0], b.q[1]] for b in items]})
-                )
-            t4 = time.monotonic()
-            # 4. commands (zero-order hold for the missing ones)
-            cmd_until = t0 + 0.95 * period if realtime else time.monotonic() + deadline_s
-            cmds = self.inbox.wait(cmd_until)
-            t5 = time.monotonic()
-            delivered = np.zeros((n, n), dtype=np.uint8)
-            age = np.full((n, n), -1, dtype=np.int32)
-            triggered = np.zeros(n, dtype=bool)
-            for a, m in cmds.items():
-                i = a - 1
-                if not alive[i]:
-                    continue
-                self.u_hold[i] = m.u
-                self.srm_active[i] = m.srm
-                triggered[i] = m.trig
-                self.agent_rejects[i] = m.rej
-                table = sent_rx.get(i, {})
-                for sender1, seq in m.rx:
-                    sent_tick = table.get((sender1 - 1, seq))
-                    if sent_tick is not None:
-                        delivered[sender1 - 1, i] += 1
-                        age[sender1 - 1, i] = tick - sent_tick
+            delivered, age, triggered = self._apply_commands(tick, cmds, alive, sent)
             missing = sorted(live - set(cmds))
             self.missed[[a - 1 for a in cmds]] = 0
             for a in missing:
@@ -352,10 +373,11 @@ class World:
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)
-            # 5. telemetry, then integrate
             self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
-            phase_s += np.diff([t0, t1, t2, t3, t4, t5, time.monotonic()])
+            # each command carried its agent's broadcast for the next tick
+            broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
+            phase_s += np.diff([t0, t1, t2, t3, time.monotonic()])
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
@@ -373,18 +395,17 @@ class World:
                 else:
                     overruns += 1
         # final pose row
-        final_u = np.zeros((n, 2))
         final_leader = self.leader(self.alive.copy())
-        self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, final_u, self.alive.copy(), np.zeros(n, dtype=bool), None,
-                                         np.zeros((n, n), np.uint8), np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64)))
+        self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, np.zeros((n, 2)),
+                                         self.alive.copy(), np.zeros(n, dtype=bool), None, np.zeros((n, n), np.uint8),
+                                         np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64)))
         wall = time.monotonic() - t_start
-        sim_time = tick * lim.dt
         self._status(
             "done", reason=reason, ticks=tick, wall_s=wall, ticks_per_s=tick / wall if wall > 0 else None,
             real_time_factor=(tick * period / wall) if (realtime and wall > 0) else None, overruns=overruns,
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
-            in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=sim_time,
-            phase_ms=dict(zip(("state", "wait_pose", "relay", "rx", "wait_cmd", "finish"), (phase_s / max(tick, 1) * 1e3).round(4).tolist())),
+            in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=tick * lim.dt,
+            phase_ms=dict(zip(("relay", "send", "wait_cmd", "finish"), (phase_s / max(tick, 1) * 1e3).round(4).tolist())),
         )
         # stay until the supervisor has everything and says stop (bounded): our token going away
         # must not race the last telemetry on its way to the supervisor

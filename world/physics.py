@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from licm_swarm.agent.control import norm2, saturate
 
@@ -51,7 +50,7 @@ def proximity(
     obstacles: np.ndarray,
     agent_radius: float,
     obstacle_radius: float,
-    obstacle_tree: cKDTree | None = None,
+    obstacle_tree=None,  # noqa: ANN001 - scipy.spatial.cKDTree, imported only when needed
 ) -> Proximity:
     """Nearest distances and contacts between agents and obstacles and among agents.
 
@@ -70,6 +69,8 @@ def proximity(
             min_obs = float(d_all.min())
             obstacle_hits = [(int(i), int(j), float(d_all[i, j])) for i, j in zip(*np.nonzero(d_all < limit))]
         else:
+            from scipy.spatial import cKDTree  # agents import this module too: keep scipy out of their start-up
+
             tree = obstacle_tree if obstacle_tree is not None else cKDTree(obstacles)
             dist, _ = tree.query(q, k=1)
             min_obs = float(np.min(dist))
@@ -86,6 +87,8 @@ def proximity(
             min_agent = float(d_all[upper].min())
             agent_hits = [(int(i), int(j), float(d_all[i, j])) for i, j in zip(*np.nonzero((d_all < limit) & upper))]
         else:
+            from scipy.spatial import cKDTree
+
             agent_tree = cKDTree(q)
             dist, _ = agent_tree.query(q, k=2)
             min_agent = float(np.min(dist[:, 1]))
