@@ -16,6 +16,7 @@ Broadcasts that never reached the relay at all show as gaps in the sender's sequ
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,13 +42,13 @@ class Telemetry:
     agent_rejects: int
 
 
-def _grid(data: dict, key: str, n: int, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+def _grid(data: dict, key: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
     raw = data.get(key)
-    size = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    if not isinstance(raw, bytes) or len(raw) != size:
+    dt = np.dtype(dtype)
+    if not isinstance(raw, bytes) or len(raw) != math.prod(shape) * dt.itemsize:
         raise wire.Reject("schema", f"telemetry field {key}")
-    arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+    arr = np.frombuffer(raw, dtype=dt).reshape(shape)
+    if dt.kind == "f" and not np.isfinite(arr).all():
         raise wire.Reject("non_finite", key)
     return arr
 
@@ -65,23 +66,23 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
         raise wire.Reject("schema", "telemetry late")
     record = TickRecord(
         tick=k,
-        q=_grid(data, "q", n, "<f8", (n, 2)).copy(),
-        u=_grid(data, "u", n, "<f8", (n, 2)).copy(),
-        heading=_grid(data, "heading", n, "<f8", (n,)).copy(),
-        alive=_grid(data, "alive", n, "u1", (n,)).astype(bool),
-        srm_active=_grid(data, "srm", n, "u1", (n,)).astype(bool),
-        triggered=_grid(data, "trig", n, "u1", (n,)).astype(bool),
+        q=_grid(data, "q", "<f8", (n, 2)).copy(),
+        u=_grid(data, "u", "<f8", (n, 2)).copy(),
+        heading=_grid(data, "heading", "<f8", (n,)).copy(),
+        alive=_grid(data, "alive", "u1", (n,)).astype(bool),
+        srm_active=_grid(data, "srm", "u1", (n,)).astype(bool),
+        triggered=_grid(data, "trig", "u1", (n,)).astype(bool),
         leader=leader,
     )
     tick_s = data.get("tick_s", 0.0)
     return Telemetry(
         record=record,
-        in_range=_grid(data, "in_range", n, "u1", (n, n)).astype(bool),
-        sent=_grid(data, "sent", n, "u1", (n, n)).astype(np.int64),
-        dropped=_grid(data, "dropped", n, "u1", (n, n)).astype(np.int64),
-        delivered=_grid(data, "delivered", n, "u1", (n, n)).astype(np.int64),
-        age=_grid(data, "age", n, "<i4", (n, n)).copy(),
-        uplink_gaps=_grid(data, "uplink_gaps", n, "<i8", (n,)).copy(),
+        in_range=_grid(data, "in_range", "u1", (n, n)).astype(bool),
+        sent=_grid(data, "sent", "u1", (n, n)).astype(np.int64),
+        dropped=_grid(data, "dropped", "u1", (n, n)).astype(np.int64),
+        delivered=_grid(data, "delivered", "u1", (n, n)).astype(np.int64),
+        age=_grid(data, "age", "<i4", (n, n)).copy(),
+        uplink_gaps=_grid(data, "uplink_gaps", "<i8", (n,)).copy(),
         late=late,
         tick_s=float(tick_s) if isinstance(tick_s, (int, float)) else 0.0,
         world_rejects=int(data.get("world_rejects", 0)) if type(data.get("world_rejects", 0)) is int else 0,

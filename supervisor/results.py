@@ -15,7 +15,6 @@ A crash leaves ``trajectory.csv`` and ``events.jsonl`` readable up to the last f
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -78,8 +77,7 @@ class RunWriter:
         _write_json(self.dir / "scenario.json", scenario_to_dict(scenario))
         _write_json(self.dir / "metrics.json", {"complete": False, "mode": mode, "ticks": 0})
         self._csv_file = open(self.dir / "trajectory.csv", "w", newline="", encoding="utf-8")
-        self._csv = csv.writer(self._csv_file)
-        self._csv.writerow(CSV_COLUMNS)
+        self._csv_file.write(",".join(CSV_COLUMNS) + "\n")
         self._events = open(self.dir / "events.jsonl", "w", encoding="utf-8")
         self._last_flush = time.monotonic()
         self._rows: list[TickRecord] = []
@@ -104,17 +102,18 @@ class RunWriter:
     def record(self, rec: TickRecord) -> None:
         """Append one tick: trajectory rows, SRM triggers, contacts and arrival."""
         self._rows.append(rec)
-        q, u = rec.q, rec.u
-        for i in range(self.form.n):
-            self._csv.writerow(
-                [rec.tick, i + 1, repr(float(q[i, 0])), repr(float(q[i, 1])), repr(float(u[i, 0])), repr(float(u[i, 1])),
-                 round(float(rec.heading[i]), 6), int(rec.alive[i]), int(rec.srm_active[i]), int(i == rec.leader)]
-            )
+        q, u = rec.q.tolist(), rec.u.tolist()
+        heading, alive, srm = rec.heading.tolist(), rec.alive.tolist(), rec.srm_active.tolist()
+        self._csv_file.write("".join(
+            f"{rec.tick},{i + 1},{q[i][0]!r},{q[i][1]!r},{u[i][0]!r},{u[i][1]!r},{round(heading[i], 6)},"
+            f"{int(alive[i])},{int(srm[i])},{int(i == rec.leader)}\n"
+            for i in range(self.form.n)
+        ))
         for i in np.flatnonzero(rec.triggered):
             self.srm_triggers[i] += 1
             self.event("srm_trigger", rec.tick, agent=int(i) + 1)
         self._account_contacts(rec)
-        if self.arrival_tick is None and physics.arrived(q[rec.leader], self.form.target, self.scenario.stop.arrival_tolerance):
+        if self.arrival_tick is None and physics.arrived(rec.q[rec.leader], self.form.target, self.scenario.stop.arrival_tolerance):
             self.arrival_tick = rec.tick
             self.event("arrival", rec.tick, agent=rec.leader + 1)
         now = time.monotonic()

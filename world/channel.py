@@ -72,9 +72,12 @@ class Channel:
         sent = np.zeros((self.n, self.n), dtype=bool)
         for b in broadcasts:
             sent[b.sender] = in_range[b.sender]
-        draws = np.ones((self.n, self.n))
-        draws[sent] = self.rng.random(int(sent.sum()))  # row-major: sender, then receiver
-        dropped = sent & (draws < loss)
+        if loss.any():
+            draws = np.ones((self.n, self.n))
+            draws[sent] = self.rng.random(int(sent.sum()))  # row-major: sender, then receiver
+            dropped = sent & (draws < loss)
+        else:  # the ideal channel draws nothing (the stream of a lossy run is unchanged by this)
+            dropped = np.zeros_like(sent)
         passed = sent & ~dropped
         by_sender = {b.sender: b for b in broadcasts}
         for s, r in zip(*np.nonzero(passed)):
@@ -136,6 +139,9 @@ class LinkConditions:
         self.rate_hz = rate_hz
         self.rng = np.random.default_rng([seed, 0x11C])
         self.bad = [np.zeros((n, n), dtype=bool) for _ in self.faults]
+        self._constant = None
+        if not self.faults and not jitter:
+            self._constant = (np.full((n, n), loss), np.full((n, n), delay, dtype=np.int64))
 
     def _mask(self, fault) -> np.ndarray:  # noqa: ANN001
         if fault.kind == "partition":
@@ -152,6 +158,8 @@ class LinkConditions:
     def at(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
         """(loss (N, N) float, delay (N, N) int ticks) in force at ``tick``."""
         n = self.n
+        if self._constant is not None:  # no faults, no jitter: nothing to draw
+            return self._constant
         keep = np.ones((n, n))  # probability a message survives
         delay = np.full((n, n), self.base_delay, dtype=np.int64)
         keep *= 1.0 - self.base_loss
