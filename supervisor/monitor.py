@@ -7,6 +7,7 @@ The world publishes one telemetry message per tick (poses, commands, and per-lin
 - ``sent``: broadcasts of i that reached the relay while j was within ``rho_com``;
 - ``dropped``: of those, dropped by the channel model (injected loss);
 - ``delivered``: received by j, confirmed by j's command echoing (sender, seq);
+- ``late``: received, but the receiver's confirming command came after its tick's deadline;
 - ``incidental``: sent, not dropped, never received (and not still in flight): loss nobody injected.
 
 Broadcasts that never reached the relay at all show as gaps in the sender's sequence numbers
@@ -36,6 +37,8 @@ class Telemetry:
     delivered: np.ndarray
     age: np.ndarray
     uplink_gaps: np.ndarray
+    late_delivered: np.ndarray
+    late_broadcasts: np.ndarray
     late: list[int]
     tick_s: float
     world_rejects: int
@@ -83,6 +86,8 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
         delivered=_grid(data, "delivered", "u1", (n, n)).astype(np.int64),
         age=_grid(data, "age", "<i4", (n, n)).copy(),
         uplink_gaps=_grid(data, "uplink_gaps", "<i8", (n,)).copy(),
+        late_delivered=_grid(data, "late_delivered", "u1", (n, n)).astype(np.int64),
+        late_broadcasts=_grid(data, "late_broadcasts", "<i8", (n,)).copy(),
         late=late,
         tick_s=float(tick_s) if isinstance(tick_s, (int, float)) else 0.0,
         world_rejects=int(data.get("world_rejects", 0)) if type(data.get("world_rejects", 0)) is int else 0,
@@ -98,7 +103,9 @@ class LinkStats:
         self.sent = np.zeros((n, n), dtype=np.int64)
         self.dropped = np.zeros((n, n), dtype=np.int64)
         self.delivered = np.zeros((n, n), dtype=np.int64)
-        self.uplink_lost = np.zeros(n, dtype=np.int64)
+        self.late = np.zeros((n, n), dtype=np.int64)
+        self.uplink_gaps = np.zeros(n, dtype=np.int64)
+        self.uplink_late = np.zeros(n, dtype=np.int64)
         self.ticks: list[int] = []
         self.log_in_range: list[np.ndarray] = []
         self.log_delivered: list[np.ndarray] = []
@@ -108,15 +115,22 @@ class LinkStats:
         self.sent += tel.sent
         self.dropped += tel.dropped
         self.delivered += tel.delivered
-        self.uplink_lost += tel.uplink_gaps
+        self.late += tel.late_delivered
+        self.uplink_gaps += tel.uplink_gaps
+        self.uplink_late += tel.late_broadcasts
         self.ticks.append(tel.record.tick)
         self.log_in_range.append(tel.in_range)
         self.log_delivered.append(tel.delivered.astype(np.uint8))
         self.log_age.append(tel.age)
 
+    @property
+    def uplink_lost(self) -> np.ndarray:
+        """Broadcasts that never reached the relay: sequence gaps, less those that came late."""
+        return np.maximum(self.uplink_gaps - self.uplink_late, 0)
+
     def incidental(self, in_flight: np.ndarray | None = None) -> np.ndarray:
         pending = in_flight if in_flight is not None else 0
-        return np.maximum(self.sent - self.dropped - self.delivered - pending, 0)
+        return np.maximum(self.sent - self.dropped - self.delivered - self.late - pending, 0)
 
     def totals(self, in_flight: np.ndarray | None = None) -> dict[str, int]:
         return {
@@ -125,6 +139,8 @@ class LinkStats:
             "injected_loss": int(self.dropped.sum()),
             "incidental_loss": int(self.incidental(in_flight).sum() + self.uplink_lost.sum()),
             "uplink_lost": int(self.uplink_lost.sum()),
+            "late_delivered": int(self.late.sum()),
+            "late_broadcasts": int(self.uplink_late.sum()),
             "in_flight": int(in_flight.sum()) if in_flight is not None else 0,
         }
 
@@ -136,8 +152,9 @@ class LinkStats:
                 if i != j and self.sent[i, j]:
                     rows.append({
                         "sender": i + 1, "receiver": j + 1, "sent": int(self.sent[i, j]), "delivered": int(self.delivered[i, j]),
+                        "late": int(self.late[i, j]),
                         "injected_loss": int(self.dropped[i, j]), "incidental_loss": int(inc[i, j]),
-                        "loss_rate": round(1 - self.delivered[i, j] / self.sent[i, j], 6),
+                        "loss_rate": round(1 - (self.delivered[i, j] + self.late[i, j]) / self.sent[i, j], 6),
                     })
         return rows
 
@@ -145,7 +162,7 @@ class LinkStats:
         """``links.csv`` (per link totals) and ``links.npz`` (per-tick in-range, delivered and age grids)."""
         rows = self.per_link(in_flight)
         with open(run_dir / "links.csv", "w", newline="", encoding="utf-8") as f:
-            w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "injected_loss", "incidental_loss", "loss_rate"])
+            w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "late", "injected_loss", "incidental_loss", "loss_rate"])
             w.writeheader()
             w.writerows(rows)
         k = len(self.ticks)
@@ -155,5 +172,5 @@ class LinkStats:
             in_range=np.array(self.log_in_range, dtype=bool).reshape(k, self.n, self.n),
             delivered=np.array(self.log_delivered, dtype=np.uint8).reshape(k, self.n, self.n),
             age=np.array(self.log_age, dtype=np.int32).reshape(k, self.n, self.n),
-            sent=self.sent, dropped=self.dropped, delivered_total=self.delivered, uplink_lost=self.uplink_lost,
+            sent=self.sent, dropped=self.dropped, delivered_total=self.delivered, late_total=self.late, uplink_lost=self.uplink_lost,
         )

@@ -68,6 +68,7 @@ class Inbox:
         self.rejects: Counter[str] = Counter()
         self.late: Counter[int] = Counter()
         self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
+        self.late_cmds: list = []  # commands that came after their tick: accounted, not applied
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
         with self.cond:
@@ -93,6 +94,8 @@ class Inbox:
             if kind != r.kind or msg.k != r.tick:
                 if msg.k < r.tick or (msg.k == r.tick and kind == "pose" and r.kind == "cmd"):
                     self.late[agent] += 1
+                    if kind == "cmd" and len(self.late_cmds) < 100_000:
+                        self.late_cmds.append(msg)
                 else:
                     self.rejects["wrong_tick"] += 1
                 return
@@ -323,6 +326,24 @@ class World:
                     age[sender1 - 1, i] = tick - sent_tick
         return delivered, age, triggered
 
+    def _take_late_commands(self, history: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
+        """Commands that arrived after their tick are not applied, but what they confirm was
+        delivered (late, not lost) and the broadcast they carried reached the relay (late)."""
+        n = self.form.n
+        late_delivered = np.zeros((n, n), dtype=np.uint8)
+        late_broadcasts = np.zeros(n, dtype=np.int64)
+        with self.inbox.cond:
+            late, self.inbox.late_cmds = self.inbox.late_cmds, []
+        for m in late:
+            i = m.id - 1
+            table = history.get(m.k, {}).get(i, {})
+            for sender1, seq in m.rx:
+                if (sender1 - 1, seq) in table:
+                    late_delivered[sender1 - 1, i] += 1
+            if m.next is not None:
+                late_broadcasts[i] += 1
+        return late_delivered, late_broadcasts
+
     def _run_ticks(self) -> int:
         if not self._wait_for_start():
             return 1
@@ -341,6 +362,7 @@ class World:
         tick, reason, overruns, late_cmds = 0, "", 0, 0
         # where a tick's time goes: relay, send, wait for the commands, the rest
         phase_s = np.zeros(4)
+        history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
         broadcasts = self._first_broadcasts(t_start + (0.9 * period if realtime else deadline_s))
         while True:
             t0 = time.monotonic()
@@ -360,10 +382,13 @@ class World:
             t1 = time.monotonic()
             self.inbox.open("cmd", tick, live)
             sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
+            history[tick] = sent
+            history.pop(tick - 256, None)
             t2 = time.monotonic()
             cmds = self.inbox.wait(t0 + 0.95 * period if realtime else time.monotonic() + deadline_s)
             t3 = time.monotonic()
             delivered, age, triggered = self._apply_commands(tick, cmds, alive, sent)
+            late_delivered, late_broadcasts = self._take_late_commands(history)
             missing = sorted(live - set(cmds))
             self.missed[[a - 1 for a in cmds]] = 0
             for a in missing:
@@ -373,7 +398,8 @@ class World:
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)
-            self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps))
+            self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps,
+                                             late_delivered, late_broadcasts))
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
@@ -414,7 +440,8 @@ class World:
         return 0 if reason in ("arrived", "k_max") or reason.startswith("leader lost") else 1
 
     def _telemetry(self, tick: int, leader: int, u: np.ndarray, alive: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
-                   delivered: np.ndarray, age: np.ndarray, late: list[int], tick_s: float, uplink_gaps: np.ndarray) -> bytes:
+                   delivered: np.ndarray, age: np.ndarray, late: list[int], tick_s: float, uplink_gaps: np.ndarray,
+                   late_delivered: np.ndarray | None = None, late_broadcasts: np.ndarray | None = None) -> bytes:
         """One tick for the supervisor: poses at tick k, applied commands, and per-link counts as (N, N) byte grids."""
         n = self.form.n
         empty = np.zeros((n, n), dtype=np.uint8)
@@ -430,6 +457,8 @@ class World:
             "in_range": grid(result.in_range if result else None), "sent": grid(result.sent if result else None),
             "dropped": grid(result.dropped if result else None), "delivered": delivered.astype(np.uint8).tobytes(),
             "age": age.astype("<i4").tobytes(), "uplink_gaps": uplink_gaps.astype("<i8").tobytes(),
+            "late_delivered": grid(late_delivered),
+            "late_broadcasts": (np.zeros(n, np.int64) if late_broadcasts is None else late_broadcasts).astype("<i8").tobytes(),
             "late": [int(a) for a in late], "tick_s": tick_s,
             "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": int(self.agent_rejects.sum()),
         })

@@ -116,6 +116,8 @@ def test_frozen_follower_hits_the_deadline_then_catches_up(run_cli, tmp_path):
     assert max(late) <= resumed[0]["tick"] + 2
     assert m["arrived"] and m["alive"] == [1, 2, 3, 4, 5, 6] and m["formation_error_max"] <= 0.1
     assert m["world"]["late_cmds"] == len(late)
+    # what the frozen agent answered after SIGCONT is late, not lost
+    assert m["late_delivered"] >= 5 * len(late) and m["late_broadcasts"] == len(late) and m["incidental_loss"] == 0
 
 
 def test_killed_agent_restarts_and_rejoins(run_cli, tmp_path):
