@@ -107,7 +107,7 @@ class Keys:
 # ------------------------------------------------------------------------------------------------
 # messages
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]  # ints accepted; no strings, no bools
 AgentId = Annotated[StrictInt, Field(ge=1, le=MAX_AGENTS)]
 Tick = Annotated[StrictInt, Field(ge=0, le=1 << 62)]
 Count = Annotated[StrictInt, Field(ge=0, le=1 << 62)]

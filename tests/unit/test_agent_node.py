@@ -5,12 +5,18 @@ fake publishers that hand every message to real AgentBrains."""
 
 from __future__ import annotations
 
+import math
+import queue
+import threading
+from dataclasses import dataclass
+
 import msgpack
 import numpy as np
 import pytest
 
 from licm_swarm import engine, wire
 from licm_swarm.agent.node import AgentBrain
+from licm_swarm.world import physics
 from licm_swarm.scenarios import resolve
 
 
@@ -19,14 +25,24 @@ def triangle():
     return resolve(shape="triangle")
 
 
-def state(brain: AgentBrain, k: int, q=None, obs=()) -> wire.StateMsg:
+def state(brain: AgentBrain, k: int = 0, q=None, obs=()) -> wire.StateMsg:
     q = tuple(brain.form.initial[brain.i]) if q is None else q
     return wire.StateMsg(id=brain.id, k=k, q=q, obs=list(obs))
+
+
+def rx(brain: AgentBrain, k: int, poses=(), q=None, obs=()) -> wire.RxMsg:
+    """The world's message of tick ``k``: by default the agent at its start, sensing nothing."""
+    q = tuple(brain.form.initial[brain.i]) if q is None else q
+    return wire.RxMsg(id=brain.id, k=k, q=q, obs=list(obs), poses=list(poses))
 
 
 def roundtrip(reply: dict, cls, agent: int):
     """Pack a reply as the node does (encode_raw) and decode it as the receiver does."""
     return wire.decode(wire.encode_raw(reply), cls, agent_from_key=agent)
+
+
+def hexes(values) -> list[str]:
+    return [float(x).hex() for x in values]
 
 
 # ------------------------------------------------------------------------------------------
@@ -35,22 +51,25 @@ def roundtrip(reply: dict, cls, agent: int):
 
 def test_agent_replies_validate_against_the_wire_models(triangle):
     brain = AgentBrain(triangle, 1)
-    st = wire.decode(wire.encode(state(brain, 0, obs=[(0.0, 1.5)])), wire.StateMsg, 1)
-    pose_dict = brain.on_state(st)
-    pose = roundtrip(pose_dict, wire.PoseMsg, 1)
+    st = wire.decode(wire.encode(state(brain, 0)), wire.StateMsg, 1)
+    pose = roundtrip(brain.on_state(st), wire.PoseMsg, 1)
     assert (pose.id, pose.k, pose.seq) == (1, 0, 1)
     assert pose.q == (-4.0, -1.5)
-    rx = wire.RxMsg(id=1, k=0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)])
-    cmd_dict = brain.on_rx(wire.decode(wire.encode(rx), wire.RxMsg, 1))
-    cmd = roundtrip(cmd_dict, wire.CmdMsg, 1)
+    assert math.isfinite(pose.t)
+    msg = rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)], obs=[(0.0, 1.5)])
+    cmd = roundtrip(brain.on_rx(wire.decode(wire.encode(msg), wire.RxMsg, 1)), wire.CmdMsg, 1)
     assert (cmd.id, cmd.k) == (1, 0)
     assert cmd.rx == [(2, 1), (3, 1)]
     assert cmd.rej == 0
     assert all(np.isfinite(cmd.u)) and np.hypot(*cmd.u) <= triangle.limits.v_max * (1 + 1e-12)
     assert np.hypot(*cmd.u) > 0  # out of formation: it moves
-    # the second tick counts its broadcasts on
-    pose2 = roundtrip(brain.on_state(state(brain, 1)), wire.PoseMsg, 1)
-    assert pose2.seq == 2 and pose2.k == 1
+    # the command carries the broadcast for tick 1: the second broadcast, the pose it leads to
+    assert cmd.next is not None and cmd.next[0] == 2
+    assert all(math.isfinite(x) for x in cmd.next[1:])
+    assert cmd.next[1:3] != pose.q
+    # the next tick counts its broadcasts on
+    cmd2 = roundtrip(brain.on_rx(rx(brain, 1, q=cmd.next[1:3])), wire.CmdMsg, 1)
+    assert (cmd2.k, cmd2.next[0]) == (1, 3)
 
 
 def test_agent_command_is_the_control_law_for_what_it_received(triangle):
@@ -58,25 +77,130 @@ def test_agent_command_is_the_control_law_for_what_it_received(triangle):
     # saturated to v_max along the direction from its start (-6, -2.6)
     brain = AgentBrain(triangle, 3)
     brain.on_state(state(brain, 0))
-    cmd = roundtrip(brain.on_rx(wire.RxMsg(id=3, k=0)), wire.CmdMsg, 3)
+    cmd = roundtrip(brain.on_rx(rx(brain, 0)), wire.CmdMsg, 3)
     d = np.array([14.0, 14.0]) - np.array([-6.0, -2.6])
     np.testing.assert_allclose(cmd.u, triangle.limits.v_max * d / np.linalg.norm(d), rtol=1e-12)
+    # and its next broadcast is one tick of motion at that speed
+    np.testing.assert_allclose(cmd.next[1:3], np.array([-6.0, -2.6]) + triangle.limits.dt * np.array(cmd.u), rtol=1e-12)
 
 
-def test_agent_ignores_old_ticks_and_bad_deliveries(triangle):
+def test_agent_uses_the_pose_and_obstacles_of_the_rx(triangle):
+    # localisation and sensing now arrive with every rx: they replace what state(0) said
     brain = AgentBrain(triangle, 1)
-    assert brain.on_state(state(brain, 5)) is not None
-    assert brain.on_state(state(brain, 5)) is None  # not newer
-    assert brain.on_state(state(brain, 4)) is None
-    assert brain.rejects["old_tick"] == 2
-    assert brain.on_rx(wire.RxMsg(id=1, k=4)) is None  # not the current tick
-    assert brain.rejects["wrong_tick"] == 1
+    brain.on_state(state(brain, 0))
+    brain.on_rx(rx(brain, 0, q=(1.0, 2.0), obs=[(0.0, 1.5), (4.0, 3.0)]))
+    inp = brain.inputs()
+    np.testing.assert_array_equal(inp.q, [[1.0, 2.0]])
+    np.testing.assert_array_equal(inp.obs_q, [[0.0, 1.5], [4.0, 3.0]])
+    assert inp.obs_owner.tolist() == [0, 0]
+    brain.on_rx(rx(brain, 1, q=(1.5, 2.5)))  # nothing sensed any more
+    inp = brain.inputs()
+    np.testing.assert_array_equal(inp.q, [[1.5, 2.5]])
+    assert inp.obs_q.shape == (0, 2) and len(inp.obs_owner) == 0
+
+
+def brain_situations(triangle):
+    """(brain, rx) pairs covering a saturated leader, an unsaturated leader near the target, a
+    follower with neighbours and obstacles close by (repulsion, SRM) and a pose far from the origin."""
+    v_max, target = triangle.limits.v_max, np.array(triangle.environment.target)
+    out = []
+    b = AgentBrain(triangle, 3)
+    out.append((b, rx(b, 0)))
+    b = AgentBrain(triangle, 3)
+    out.append((b, rx(b, 4, q=tuple(target - [0.1 * v_max, -0.37 * v_max]))))
+    b = AgentBrain(triangle, 1)
+    out.append((b, rx(b, 7, q=(0.1 + 0.2, 1.1), obs=[(0.0, 1.5), (0.9, 1.6)],
+                      poses=[(2, 7, 8, 0.7, 1.2), (3, 6, 7, -0.3, 0.4)])))
+    b = AgentBrain(triangle, 2)
+    out.append((b, rx(b, 3, q=(12345.678901, -98765.4321), poses=[(3, 3, 4, 12346.0, -98765.0)])))
+    return out
+
+
+def test_next_is_the_world_integration_of_q_and_u_bit_for_bit(triangle):
+    lim = triangle.limits
+    saturated = 0
+    for brain, msg in brain_situations(triangle):
+        cmd = roundtrip(brain.on_rx(msg), wire.CmdMsg, brain.id)
+        # the agent's own view: one row
+        alone = physics.step(np.array([msg.q]), np.array([cmd.u]), lim.dt, lim.v_max)[0]
+        assert hexes(cmd.next[1:3]) == hexes(alone), (brain.id, msg.k)
+        # the world's: every agent in one batch, with the moving mask, from the decoded command
+        q = np.array([[3.0, -7.0], msg.q, [1e3, 1e-3]])
+        u = np.array([[5.0, 5.0], cmd.u, [0.0, -1e-9]])
+        world = physics.step(q, u, lim.dt, lim.v_max, np.array([True, True, False]))[1]
+        assert hexes(cmd.next[1:3]) == hexes(world), (brain.id, msg.k)
+        saturated += np.hypot(*cmd.u) >= lim.v_max * (1 - 1e-12)
+    assert 0 < saturated < len(brain_situations(triangle))  # both regimes covered
+
+
+def test_seq_counts_every_broadcast_and_nothing_else(triangle):
+    brain = AgentBrain(triangle, 2)
+    seqs = [brain.on_state(state(brain, 0))["seq"]]
+    assert brain.on_state(state(brain, 0)) is None  # rejected: no broadcast, no seq
+    for k in range(6):
+        seqs.append(brain.on_rx(rx(brain, k))["next"][0])
+        assert brain.on_rx(rx(brain, k)) is None  # a repeat: rejected, no seq
+    assert seqs == [1, 2, 3, 4, 5, 6, 7]
+    assert brain.rejects["old_tick"] == 7
+
+
+def test_state_is_accepted_only_before_the_first_rx(triangle):
+    brain = AgentBrain(triangle, 1)
+    assert brain.on_state(state(brain, 0)) is not None
+    assert brain.on_state(state(brain, 0)) is None  # not newer
+    assert brain.rejects["old_tick"] == 1
+    assert brain.on_rx(rx(brain, 0)) is not None
+    for k in (0, 1, 5, 1000):  # once it has answered an rx, no state is taken, whatever its tick
+        assert brain.on_state(state(brain, k, q=(9.0, 9.0))) is None
+    assert brain.rejects["old_tick"] == 5
+    assert brain.answered == 0 and brain.seq == 2
+    np.testing.assert_array_equal(brain.q, [brain.form.initial[0]])  # the rejected states changed nothing
+    # the same for a brain that never saw a state
+    fresh = AgentBrain(triangle, 1)
+    fresh.on_rx(rx(fresh, 3))
+    assert fresh.on_state(state(fresh, 4)) is None
+    assert fresh.rejects["old_tick"] == 1
+
+
+def test_rx_for_an_answered_tick_is_rejected(triangle):
+    brain = AgentBrain(triangle, 1)
+    brain.on_state(state(brain, 0))
+    assert brain.on_rx(rx(brain, 5)) is not None
+    assert brain.answered == 5
+    for k in (5, 4, 0):
+        assert brain.on_rx(rx(brain, k, q=(9.0, 9.0))) is None
+    assert brain.rejects["old_tick"] == 3
+    assert brain.answered == brain.tick == 5 and brain.seq == 2
+    np.testing.assert_array_equal(brain.q, [brain.form.initial[0]])  # the rejected rx changed nothing
+    # a skipped tick is fine: it answers whatever is newer
+    cmd = roundtrip(brain.on_rx(rx(brain, 7)), wire.CmdMsg, 1)
+    assert (cmd.k, cmd.next[0]) == (7, 3)
+
+
+def test_a_restarted_brain_takes_rx_at_any_tick_without_state(triangle):
+    # a restarted process (fresh brain) joins a run in progress: the world only sends rx
+    for k in (0, 1, 57, 1 << 40):
+        brain = AgentBrain(triangle, 2)
+        cmd = roundtrip(brain.on_rx(rx(brain, k, poses=[(3, k, 9, -6.0, -2.6)])), wire.CmdMsg, 2)
+        assert (cmd.k, cmd.next[0], cmd.rx) == (k, 1, [(3, 9)])  # its broadcasts count from 1 again
+        assert brain.answered == brain.tick == k
+        assert sum(brain.rejects.values()) == 0
+        assert brain.on_rx(rx(brain, k + 1))["next"][0] == 2
+        assert brain.on_state(state(brain, 0)) is None
+
+
+def test_agent_ignores_bad_deliveries(triangle):
+    brain = AgentBrain(triangle, 1)
+    assert brain.on_rx(rx(brain, 4)) is not None
+    assert brain.on_rx(rx(brain, 4)) is None  # not newer
+    assert brain.rejects["old_tick"] == 1
     # its own broadcast, a sender beyond N and a broadcast from the future are not used
-    rx = wire.RxMsg(id=1, k=5, poses=[(1, 5, 1, 0.0, 0.0), (9, 5, 1, 0.0, 0.0), (2, 6, 1, 0.0, 0.0), (3, 5, 4, -6.0, -2.6)])
-    cmd = roundtrip(brain.on_rx(rx), wire.CmdMsg, 1)
+    msg = rx(brain, 5, poses=[(1, 5, 1, 0.0, 0.0), (9, 5, 1, 0.0, 0.0), (2, 6, 1, 0.0, 0.0), (3, 5, 4, -6.0, -2.6)])
+    cmd = roundtrip(brain.on_rx(msg), wire.CmdMsg, 1)
     assert cmd.rx == [(3, 4)]
     assert brain.rejects["bad_delivery"] == 3
-    assert cmd.rej == sum(brain.rejects.values()) == 6
+    assert cmd.rej == sum(brain.rejects.values()) == 4
+    assert set(brain.table) == {2}
 
 
 def test_agent_id_out_of_range(triangle):
@@ -155,7 +279,7 @@ def test_failover_matches_the_world_rule(triangle):
 def test_a_dead_agent_leaves_the_table_at_once(triangle):
     brain = AgentBrain(triangle, 1)
     brain.on_state(state(brain, 0))
-    brain.on_rx(wire.RxMsg(id=1, k=0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)]))
+    brain.on_rx(rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)]))
     assert set(brain.table) == {1, 2}
     brain.on_membership(2, False)
     assert set(brain.table) == {2}
@@ -168,11 +292,10 @@ def test_stale_neighbours_are_not_used(triangle):
     stale_after = triangle.channel.stale_after
     brain = AgentBrain(triangle, 1)
     brain.on_state(state(brain, 0))
-    brain.on_rx(wire.RxMsg(id=1, k=0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)]))
+    brain.on_rx(rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)]))
     # from now on only agent 3 is heard from
     for k in range(1, stale_after + 2):
-        brain.on_state(state(brain, k))
-        brain.on_rx(wire.RxMsg(id=1, k=k, poses=[(3, k, k + 1, -6.0, -2.6)]))
+        brain.on_rx(rx(brain, k, poses=[(3, k, k + 1, -6.0, -2.6)]))
         inp = brain.inputs()
         if k <= stale_after:  # age k <= stale_after: still used
             np.testing.assert_array_equal(inp.nbr_q, [[-2.5, -4.0], [-6.0, -2.6]])
@@ -185,8 +308,7 @@ def test_stale_neighbours_are_not_used(triangle):
 
 def test_an_older_delivery_does_not_overwrite_a_newer_one(triangle):
     brain = AgentBrain(triangle, 1)
-    brain.on_state(state(brain, 10))
-    brain.on_rx(wire.RxMsg(id=1, k=10, poses=[(2, 10, 11, 1.0, 1.0), (2, 8, 9, 5.0, 5.0)]))  # delayed copy after
+    brain.on_rx(rx(brain, 10, poses=[(2, 10, 11, 1.0, 1.0), (2, 8, 9, 5.0, 5.0)]))  # delayed copy after
     assert brain.table[1] == (10, 11, (1.0, 1.0))
 
 
@@ -194,10 +316,10 @@ def test_the_stale_limit_is_the_scenario_s():
     s = resolve(shape="triangle", overrides=["channel.stale_after=1"])
     brain = AgentBrain(s, 1)
     brain.on_state(state(brain, 0))
-    brain.on_rx(wire.RxMsg(id=1, k=0, poses=[(2, 0, 1, -2.5, -4.0)]))
-    brain.on_state(state(brain, 1))
+    brain.on_rx(rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0)]))
+    brain.on_rx(rx(brain, 1))
     assert len(brain.inputs().nbr_q) == 1
-    brain.on_state(state(brain, 2))
+    brain.on_rx(rx(brain, 2))
     assert len(brain.inputs().nbr_q) == 0
 
 
@@ -225,41 +347,80 @@ class _Pub:
         self.put = put
 
 
-def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit"):
-    """Run World._run_ticks with every publisher replaced by a function: the world's state and rx
-    messages are decoded with wire.decode and fed to one AgentBrain per agent, whose replies go
-    back through the world's own Inbox.offer.  ``on_telemetry(world, brains, record)`` sees each
-    unpacked telemetry record.  Returns (world, brains, statuses, telemetry records, exit code)."""
+@dataclass
+class InProcessRun:
+    world: object
+    brains: list[AgentBrain]  # the current brain of each agent (a restart replaces one)
+    statuses: list[wire.StatusMsg]
+    telemetry: list[dict]
+    code: int
+    trace: list[tuple[int, object, dict | None]]  # (agent id, decoded world message, reply), in order
+
+    def q_at(self, k: int) -> np.ndarray:
+        """The world's true poses at tick ``k`` as its telemetry reported them."""
+        return np.frombuffer(self.telemetry[k]["q"], "<f8").reshape(-1, 2)
+
+    def received(self, agent: int, cls=wire.RxMsg) -> list:
+        return [(m, r) for a, m, r in self.trace if a == agent and isinstance(m, cls)]
+
+
+def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit", threaded: bool = False, tamper=None) -> InProcessRun:
+    """Run World._run_ticks with every publisher replaced by a function: the world's state (tick 0)
+    and rx messages are decoded with wire.decode and fed to one AgentBrain per agent, whose replies
+    (pose(0), then cmd(k) with the next broadcast) go back through the world's own Inbox.offer.
+
+    The world opens the round before it publishes and then blocks in Inbox.wait for the commands;
+    ``threaded=False`` answers inside ``put`` (the reply is in the inbox before ``put`` returns),
+    ``threaded=True`` answers from one worker thread (in order), so the world really waits and is
+    woken by the offers, as with Zenoh callbacks.  ``on_telemetry(world, run, record)`` sees each
+    unpacked telemetry record (in the world's thread, when every command of the tick is in);
+    ``tamper(agent, reply)`` may replace a reply on its way to the world (the trace keeps the original)."""
     from licm_swarm.world.node import World
     from licm_swarm.zsession import Endpoints
 
     world = World(scenario, run_id, Endpoints(), startup_timeout=5.0)
     keys = world.keys
     n = world.form.n
-    brains = [AgentBrain(scenario, a) for a in range(1, n + 1)]
-    statuses: list = []
-    telemetry: list = []
+    run = InProcessRun(world, [AgentBrain(scenario, a) for a in range(1, n + 1)], [], [], -1, [])
+    failures: list[BaseException] = []
 
-    def to_agent(a: int, cls, handler, reply_key):
-        def put(data: bytes) -> None:
-            msg = wire.decode(data, cls, agent_from_key=a)  # raises on a bad world message
-            reply = handler(brains[a - 1], msg)
-            if reply is not None:
-                world.inbox.offer(_Sample(reply_key(a), wire.encode_raw(reply)))
+    def answer(a: int, cls, handler, reply_key, data: bytes) -> None:
+        msg = wire.decode(data, cls, agent_from_key=a)  # raises on a bad world message
+        reply = handler(run.brains[a - 1], msg)
+        run.trace.append((a, msg, reply))
+        if reply is not None and tamper is not None:
+            reply = tamper(a, reply)
+        if reply is not None:
+            world.inbox.offer(_Sample(reply_key(a), wire.encode_raw(reply)))
 
-        return _Pub(put)
+    work: queue.Queue = queue.Queue()
+
+    def worker() -> None:
+        while (item := work.get()) is not None:
+            try:
+                answer(*item)
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+                failures.append(exc)
+                with world.inbox.cond:  # let the world run out instead of waiting for deadlines
+                    world.inbox.dead.update(range(1, n + 1))
+                    world.inbox.cond.notify_all()
+
+    def to_agent(a: int, cls, handler, reply_key) -> _Pub:
+        if threaded:
+            return _Pub(lambda data: work.put((a, cls, handler, reply_key, data)))
+        return _Pub(lambda data: answer(a, cls, handler, reply_key, data))
 
     def status(data: bytes) -> None:
         msg = wire.decode(data, wire.StatusMsg)
-        statuses.append(msg)
+        run.statuses.append(msg)
         if msg.kind == "done":
             world.stop_requested.set()  # the supervisor's "stop" after the done status
 
     def tel(data: bytes) -> None:
         record = msgpack.unpackb(data)
-        telemetry.append(record)
+        run.telemetry.append(record)
         if on_telemetry is not None:
-            on_telemetry(world, brains, record)
+            on_telemetry(world, run, record)
 
     world.pub_state = [to_agent(a, wire.StateMsg, lambda b, m: b.on_state(m), keys.pose) for a in range(1, n + 1)]
     world.pub_rx = [to_agent(a, wire.RxMsg, lambda b, m: b.on_rx(m), keys.cmd) for a in range(1, n + 1)]
@@ -268,82 +429,195 @@ def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit"):
     world.alive[:] = True
     world.ever_alive[:] = True
     world.started.set()
-    code = world._run_ticks()
-    return world, brains, statuses, telemetry, code
+    thread = threading.Thread(target=worker, daemon=True)
+    if threaded:
+        thread.start()
+    try:
+        run.code = world._run_ticks()
+    finally:
+        if threaded:
+            work.put(None)
+            thread.join(10.0)
+    if failures:
+        raise failures[0]
+    return run
 
 
-def spy_on_states(monkeypatch) -> list[wire.StateMsg]:
-    """Every StateMsg any AgentBrain is given, in order."""
-    got: list[wire.StateMsg] = []
-    original = AgentBrain.on_state
-
-    def spy(self, msg):
-        got.append(msg)
-        return original(self, msg)
-
-    monkeypatch.setattr(AgentBrain, "on_state", spy)
-    return got
+def expected_obs(scenario, q, bodies=()) -> list[tuple[float, float]]:
+    """What an agent at ``q`` senses: the obstacles in range in index order, then the dead bodies in range."""
+    points = [tuple(o) for o in scenario.environment.obstacles] + [tuple(b) for b in bodies]
+    return [p for p in points if np.linalg.norm(np.array(p) - np.array(q)) <= scenario.limits.sensing_range]
 
 
-def test_world_messages_validate_and_the_loop_matches_the_engine():
+@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
+def test_world_messages_validate_and_the_loop_matches_the_engine(threaded):
     s = resolve(shape="triangle", overrides=["stop.k_max=40"])
-    world, brains, statuses, telemetry, code = run_world_in_process(s)
-    assert code == 0
-    assert [m.kind for m in statuses] == ["running", "done"]
-    assert statuses[-1].reason == "k_max" and statuses[-1].ticks == 40
+    run = run_world_in_process(s, threaded=threaded)
+    world, brains, n = run.world, run.brains, 3
+    assert run.code == 0
+    assert [m.kind for m in run.statuses] == ["running", "done"]
+    assert run.statuses[-1].reason == "k_max" and run.statuses[-1].ticks == 40
     assert sum(world.inbox.rejects.values()) == 0, world.inbox.rejects
+    assert not world.inbox.late
     assert all(sum(b.rejects.values()) == 0 for b in brains), [b.rejects for b in brains]
-    assert all(b.tick == 39 for b in brains)
-    assert [t["k"] for t in telemetry] == list(range(41))  # one per tick and the final pose row
-    assert all(t["late"] == [] for t in telemetry)
-    # the ideal channel in lockstep: the same trajectory as the in-process engine, bit for bit
+    assert all(b.tick == b.answered == 39 for b in brains)
+    assert [t["k"] for t in run.telemetry] == list(range(41))  # one per tick and the final pose row
+    assert all(t["late"] == [] for t in run.telemetry)
+    assert all(not np.frombuffer(t["uplink_gaps"], "<i8").any() for t in run.telemetry)
+    # the ideal channel in lockstep: the same trajectory and commands as the in-process engine, bit for bit
     eng = engine.Engine(s)
-    for _ in range(40):
-        eng.step()
-    assert world.q.tobytes() == eng.q.tobytes()
+    for k in range(40):
+        rec = eng.step()
+        assert run.q_at(k).tobytes() == rec.q.tobytes(), k
+        assert run.telemetry[k]["u"] == np.asarray(rec.u, "<f8").tobytes(), k
+    assert world.q.tobytes() == eng.q.tobytes() == run.q_at(40).tobytes()
+    # one round per tick: state(0) -> pose(0) once, then rx(k) -> cmd(k) for k = 0..39
+    for a in range(1, n + 1):
+        msgs = [m for b, m, _ in run.trace if b == a]
+        assert [type(m).__name__ for m in msgs] == ["StateMsg"] + ["RxMsg"] * 40
+        assert [m.k for m in msgs] == [0] + list(range(40))
+        (st, pose), = run.received(a, wire.StateMsg)
+        assert hexes(st.q) == hexes(world.form.initial[a - 1]) and st.obs == []
+        assert (pose["kind"], pose["k"], pose["seq"], pose["q"]) == ("pose", 0, 1, list(st.q))
+        for k, (m, cmd) in enumerate(run.received(a)):
+            # rx(k) carries the true pose at k, cmd(k) the broadcast for k + 1: the true pose at k + 1
+            assert hexes(m.q) == hexes(run.q_at(k)[a - 1]), (a, k)
+            assert m.obs == expected_obs(s, m.q), (a, k)
+            assert cmd["k"] == k and cmd["next"][0] == k + 2
+            assert hexes(cmd["next"][1:3]) == hexes(run.q_at(k + 1)[a - 1]), (a, k)
+            # what neighbours use at tick k is the sender's pose at tick k (paper eq. 11-16)
+            assert [p[0] for p in m.poses] == sorted(p[0] for p in m.poses)
+            for sender, tick, seq, x, y in m.poses:
+                assert (tick, seq) == (k, k + 1), (a, k, sender)
+                assert hexes((x, y)) == hexes(run.q_at(k)[sender - 1]), (a, k, sender)
+            assert sorted(cmd["rx"]) == sorted([p[0], p[2]] for p in m.poses)
+    # every broadcast in range reached its receiver, and the receivers confirmed it
+    for t in run.telemetry[:40]:
+        in_range = np.frombuffer(t["in_range"], np.uint8).reshape(n, n)
+        assert np.frombuffer(t["delivered"], np.uint8).reshape(n, n).tolist() == in_range.tolist()
+        assert np.frombuffer(t["sent"], np.uint8).reshape(n, n).tolist() == in_range.tolist()
+    assert any(np.frombuffer(t["in_range"], np.uint8).any() for t in run.telemetry[:40])
 
 
-def test_world_state_messages_carry_sensed_obstacles(monkeypatch):
+def test_world_rx_messages_carry_the_pose_and_sensed_obstacles():
     # obstacles near the starts: agent 1 (-4, -1.5) senses (-3, -1) (1.12 away) and (-2.5, -3.5)
     # (2.5 away); agent 2 (-2.5, -4) senses only (-2.5, -3.5); nobody senses (10, 10); sensing_range 3
-    s = resolve(shape="triangle", overrides=["stop.k_max=1", "environment.obstacles=[[-3.0, -1.0], [10.0, 10.0], [-2.5, -3.5]]"])
-    got = spy_on_states(monkeypatch)
-    run_world_in_process(s)
-    by_id = {m.id: m for m in got}
-    assert set(by_id) == {1, 2, 3}
-    assert by_id[1].obs == [(-3.0, -1.0), (-2.5, -3.5)]  # in obstacle-index order
-    assert by_id[2].obs == [(-2.5, -3.5)]
-    assert by_id[3].q == (-6.0, -2.6)
-    obstacles = np.array(s.environment.obstacles)
-    for m in got:
-        expected = [tuple(o) for o in obstacles if np.linalg.norm(o - np.array(m.q)) <= s.limits.sensing_range]
-        assert m.obs == expected
+    s = resolve(shape="triangle", overrides=["stop.k_max=5", "environment.obstacles=[[-3.0, -1.0], [10.0, 10.0], [-2.5, -3.5]]"])
+    run = run_world_in_process(s)
+    first = {a: run.received(a)[0][0] for a in (1, 2, 3)}
+    assert all(m.k == 0 for m in first.values())
+    assert first[1].obs == [(-3.0, -1.0), (-2.5, -3.5)]  # in obstacle-index order
+    assert first[2].obs == [(-2.5, -3.5)]
+    assert first[3].obs == [] and first[3].q == (-6.0, -2.6)
+    for a in (1, 2, 3):
+        got = run.received(a)
+        assert [m.k for m, _ in got] == list(range(5))
+        for m, _ in got:
+            assert m.obs == expected_obs(s, m.q)
+        # and the brain acts on what the last rx said
+        np.testing.assert_array_equal(run.brains[a - 1].obs.reshape(-1, 2), np.array(got[-1][0].obs).reshape(-1, 2))
+        np.testing.assert_array_equal(run.brains[a - 1].q, [got[-1][0].q])
 
 
-def test_world_and_agents_fail_over_together_when_the_leader_dies(monkeypatch):
+@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
+def test_world_and_agents_fail_over_together_when_the_leader_dies(threaded):
     # at the telemetry of tick 10 the leader's liveliness token goes away: from tick 11 on the
     # world reports agent_down (a valid StatusMsg), names agent 2 the leader, stops sending to
-    # agent 3 and reports its body to the others as an obstacle
+    # agent 3, drops its last broadcast and reports its body to the others as an obstacle
     import zenoh
 
     s = resolve(shape="triangle", overrides=["stop.k_max=30"])
-    got = spy_on_states(monkeypatch)
 
-    def kill_leader_at_10(world, brains, record):
+    def kill_leader_at_10(world, run, record):
         if record["k"] == 10:
             world._on_alive(_Sample(world.keys.alive_agent(3), b"", kind=zenoh.SampleKind.DELETE))
-            for b in brains:
+            for b in run.brains:
                 b.on_membership(3, False)
 
-    world, brains, statuses, telemetry, code = run_world_in_process(s, kill_leader_at_10)
-    assert code == 0
-    downs = [m for m in statuses if m.kind == "agent_down"]
+    run = run_world_in_process(s, kill_leader_at_10, threaded=threaded)
+    world, brains, telemetry = run.world, run.brains, run.telemetry
+    assert run.code == 0
+    downs = [m for m in run.statuses if m.kind == "agent_down"]
     assert len(downs) == 1 and downs[0].model_extra["agent"] == 3 and downs[0].model_extra["tick"] == 11
     assert [t["leader"] for t in telemetry[:11]] == [2] * 11
     assert all(t["leader"] == 1 for t in telemetry[11:])
     assert brains[0].leader() == brains[1].leader() == 1
-    assert max(m.k for m in got if m.id == 3) == 10  # no state to the dead agent after its death
+    assert sum(world.inbox.rejects.values()) == 0 and not world.inbox.late
+    # no rx to the dead agent after its death; its last command (tick 10) was applied
+    assert [m.k for m, _ in run.received(3)] == list(range(11))
+    assert brains[2].answered == 10
+    last_cmd = run.received(3)[-1][1]
     body = tuple(world.q[2])
-    sensed_by = [m for m in got if m.id != 3 and m.k >= 11 and np.linalg.norm(np.array(m.q) - body) <= s.limits.sensing_range]
+    assert hexes(body) == hexes(run.q_at(11)[2]) == hexes(last_cmd["next"][1:3])  # it stopped where it was going
+    assert all(run.q_at(k)[2].tobytes() == run.q_at(11)[2].tobytes() for k in range(11, len(telemetry)))
+    # its broadcast for tick 11 (carried by cmd(10)) is not relayed: a dead sender is silent
+    for a in (1, 2):
+        for m, _ in run.received(a):
+            if m.k >= 11:
+                assert 3 not in [p[0] for p in m.poses], (a, m.k)
+                assert m.obs == expected_obs(s, m.q, bodies=[body]), (a, m.k)  # obstacles first, then the body
+    assert any(3 in [p[0] for p in m.poses] for a in (1, 2) for m, _ in run.received(a)[:11])  # it was heard before
+    sensed_by = [m for a in (1, 2) for m, _ in run.received(a)
+                 if m.k >= 11 and np.linalg.norm(np.array(m.q) - body) <= s.limits.sensing_range]
     assert sensed_by  # the others pass within sensing range of the body
-    assert all(body in m.obs for m in sensed_by)
+    assert all(m.obs[-1] == body for m in sensed_by)
+
+
+@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
+def test_a_restarted_agent_rejoins_with_rx_only(threaded):
+    # agent 1's process dies at the telemetry of tick 10 and a new one (a fresh AgentBrain, no
+    # memory) is up at the telemetry of tick 14: the world sends it rx(15) and nothing else, the
+    # fresh brain answers it, and its broadcasts, counted from 1 again, are relayed; the relay's
+    # gap count starts over with the new process (one broadcast of the new process is lost)
+    import zenoh
+
+    s = resolve(shape="triangle", overrides=["stop.k_max=30"])
+    old: list[AgentBrain] = []
+
+    def crash_and_restart(world, run, record):
+        if record["k"] == 10:
+            old.append(run.brains[0])
+            world._on_alive(_Sample(world.keys.alive_agent(1), b"", kind=zenoh.SampleKind.DELETE))
+            for b in run.brains[1:]:
+                b.on_membership(1, False)
+        elif record["k"] == 14:
+            run.brains[0] = AgentBrain(s, 1)
+            world._on_alive(_Sample(world.keys.alive_agent(1), b"", kind=zenoh.SampleKind.PUT))
+            for b in run.brains[1:]:
+                b.on_membership(1, True)
+
+    def lose_the_broadcast_for_18(agent, reply):
+        if agent == 1 and reply["kind"] == "cmd" and reply["k"] == 17:
+            return {key: value for key, value in reply.items() if key != "next"}  # a valid cmd without a broadcast
+        return reply
+
+    run = run_world_in_process(s, crash_and_restart, threaded=threaded, tamper=lose_the_broadcast_for_18)
+    world, telemetry = run.world, run.telemetry
+    assert run.code == 0
+    events = [(m.kind, m.model_extra["agent"], m.model_extra["tick"]) for m in run.statuses if m.kind.startswith("agent_")]
+    assert events == [("agent_down", 1, 11), ("agent_up", 1, 15)]
+    assert sum(world.inbox.rejects.values()) == 0 and not world.inbox.late
+    assert all(sum(b.rejects.values()) == 0 for b in run.brains + old)
+    gaps = [np.frombuffer(t["uplink_gaps"], "<i8").tolist() for t in telemetry]
+    assert gaps[19] == [1, 0, 0]  # seq 3 (made at 17 for 18) never reached the relay: 2, then 4
+    assert all(g == [0, 0, 0] for k, g in enumerate(gaps) if k != 19)
+    # what agent 1 was sent: state(0) and rx(0..10) (old process), then rx(15..29) (new process)
+    got = [(type(m).__name__, m.k) for a, m, _ in run.trace if a == 1]
+    assert got == [("StateMsg", 0)] + [("RxMsg", k) for k in range(11)] + [("RxMsg", k) for k in range(15, 30)]
+    assert old[0].answered == 10 and run.brains[0].answered == 29
+    new = run.received(1)[11:]
+    assert [cmd["next"][0] for _, cmd in new] == list(range(1, 16))
+    for m, cmd in new:
+        assert hexes(m.q) == hexes(run.q_at(m.k)[0])
+        assert hexes(cmd["next"][1:3]) == hexes(run.q_at(m.k + 1)[0])
+    # frozen while dead, at the pose its last command led to
+    assert all(run.q_at(k)[0].tobytes() == run.q_at(11)[0].tobytes() for k in range(11, 16))
+    assert np.frombuffer(telemetry[12]["alive"], np.uint8).tolist() == [0, 1, 1]
+    assert np.frombuffer(telemetry[15]["alive"], np.uint8).tolist() == [1, 1, 1]
+    # the others hear the new process from tick 16 on, with its new sequence numbers
+    heard = {m.k: [p for p in m.poses if p[0] == 1] for m, _ in run.received(2)}
+    assert all(heard[k] == [] for k in range(11, 16))
+    for k in range(16, 30):
+        assert [(p[1], p[2]) for p in heard[k]] in ([], [(k, k - 15)])
+        assert k != 18 or heard[k] == []
+    assert any(heard[k] for k in range(16, 30) if k != 18)

@@ -31,11 +31,13 @@ def reject_reason(payload: bytes, expected, agent_from_key=None) -> str:
 MESSAGES = [
     StateMsg(id=1, k=0, q=(-4.0, -1.5)),
     StateMsg(id=3, k=123, q=(0.25, 1e-300), obs=[(0.0, 1.5), (4.0, 3.0)]),
-    RxMsg(id=2, k=7),
-    RxMsg(id=2, k=7, poses=[(1, 7, 8, -4.0, -1.5), (3, 5, 6, 0.1, -0.2)]),
+    RxMsg(id=2, k=7, q=(-2.5, -4.0)),
+    RxMsg(id=2, k=7, q=(0.25, 1e-300), obs=[(0.0, 1.5), (4.0, 3.0)], poses=[(1, 7, 8, -4.0, -1.5), (3, 5, 6, 0.1, -0.2)]),
     PoseMsg(id=1, k=9, seq=10, q=(1.0, 2.0), t=1712345678.123456),
     CmdMsg(id=3, k=9, u=(0.07, -0.07)),
     CmdMsg(id=3, k=9, u=(0.0, 0.1), srm=True, trig=True, rx=[(1, 10), (2, 11)], rej=4),
+    CmdMsg(id=3, k=9, u=(0.0, 0.1), next=(11, -5.9, -2.5, 1712345678.123456)),
+    CmdMsg(id=1, k=0, u=(0.0, 0.0), next=(0, 0.0, -0.0, 0.0)),
     CtlMsg(cmd="start"),
     CtlMsg(cmd="stop", reason="interrupted by the user"),
     StatusMsg(v=1, kind="running"),
@@ -59,6 +61,43 @@ def test_round_trip_keeps_float_bits():
     q = (0.1 + 0.2, -1.0 / 3.0)
     back = wire.decode(wire.encode(PoseMsg(id=1, k=0, seq=1, q=q, t=0.0)), PoseMsg)
     assert back.q[0].hex() == q[0].hex() and back.q[1].hex() == q[1].hex()
+
+
+def test_round_trip_keeps_float_bits_of_the_new_fields():
+    # rx carries the agent's true pose and cmd its broadcast for the next tick: both must arrive
+    # bit for bit (the emulator reproduces the engine's trajectory exactly)
+    q = (0.1 + 0.2, -1.0 / 3.0)
+    nxt = (7, math.nextafter(1.0, 2.0), -2.0 / 3.0, 1712345678.123456)
+    rx = wire.decode(wire.encode(RxMsg(id=1, k=0, q=q, obs=[q])), RxMsg)
+    cmd = wire.decode(wire.encode(CmdMsg(id=1, k=0, u=(0.0, 0.0), next=nxt)), CmdMsg)
+    assert [x.hex() for x in rx.q] == [x.hex() for x in q]
+    assert [x.hex() for x in rx.obs[0]] == [x.hex() for x in q]
+    assert cmd.next[0] == 7 and type(cmd.next[0]) is int
+    assert [x.hex() for x in cmd.next[1:]] == [x.hex() for x in nxt[1:]]
+
+
+def test_cmd_next_is_optional():
+    # absent (or nil) ``next``: a command without a broadcast, decoded as None
+    data = dict(GOOD[CmdMsg])
+    data.pop("next")
+    assert wire.decode(pack(data), CmdMsg).next is None
+    assert wire.decode(pack({**data, "next": None}), CmdMsg).next is None
+    assert CmdMsg(id=1, k=0, u=(0.0, 0.0)).next is None
+    # a list on the wire becomes the tuple (seq, x, y, t)
+    assert wire.decode(pack(GOOD[CmdMsg]), CmdMsg).next == (4, 0.5, -0.25, 1.5)
+
+
+def test_rx_requires_the_agent_s_pose():
+    # the tick's only world -> agent message carries the agent's localisation: without it the
+    # agent cannot act, so it is a schema reject rather than a default
+    data = dict(GOOD[RxMsg])
+    data.pop("q")
+    assert reject_reason(pack(data), RxMsg) == "schema"
+    with pytest.raises(ValueError):
+        RxMsg(id=1, k=0)
+    data = dict(GOOD[RxMsg])
+    data.pop("obs")
+    assert wire.decode(pack(data), RxMsg).obs == []  # nothing sensed
 
 
 def test_message_types_table():
@@ -129,9 +168,10 @@ def test_oversized_payloads():
 
 GOOD = {
     StateMsg: {"v": 1, "kind": "state", "id": 2, "k": 5, "q": [1.0, 2.0], "obs": [[0.0, 1.5]]},
-    RxMsg: {"v": 1, "kind": "rx", "id": 1, "k": 3, "poses": [[2, 3, 1, 0.5, 0.5]]},
+    RxMsg: {"v": 1, "kind": "rx", "id": 1, "k": 3, "q": [1.0, 2.0], "obs": [[0.0, 1.5]], "poses": [[2, 3, 1, 0.5, 0.5]]},
     PoseMsg: {"v": 1, "kind": "pose", "id": 1, "k": 3, "seq": 1, "q": [0.0, 0.0], "t": 1.5},
-    CmdMsg: {"v": 1, "kind": "cmd", "id": 1, "k": 3, "u": [0.1, 0.0], "srm": False, "trig": False, "rx": [[2, 1]], "rej": 0},
+    CmdMsg: {"v": 1, "kind": "cmd", "id": 1, "k": 3, "u": [0.1, 0.0], "srm": False, "trig": False, "rx": [[2, 1]], "rej": 0,
+             "next": [4, 0.5, -0.25, 1.5]},
     CtlMsg: {"v": 1, "kind": "ctl", "cmd": "start", "reason": ""},
     StatusMsg: {"v": 1, "kind": "done", "reason": "arrived", "ticks": 3},
 }
@@ -167,11 +207,27 @@ SCHEMA_CASES = [
     (RxMsg, dict(poses=[2, 3, 1, 0.5, 0.5])),
     (CmdMsg, dict(rx=[[2]])),
     (CmdMsg, dict(u=[0.1])),
+    (RxMsg, dict(q=DROP)),
+    (RxMsg, dict(q=[1.0])),
+    (RxMsg, dict(q=[1.0, 2.0, 3.0])),
+    (RxMsg, dict(obs=[[1.0, 2.0, 3.0]])),
+    (RxMsg, dict(obs=[1.0, 2.0])),
+    (RxMsg, dict(obs=[[0.0, 0.0]] * 10_001)),
+    (CmdMsg, dict(next=[])),
+    (CmdMsg, dict(next=[4])),
+    (CmdMsg, dict(next=[4, 0.5, -0.25])),  # no send time
+    (CmdMsg, dict(next=[0.5, -0.25, 1.5])),  # no seq
+    (CmdMsg, dict(next=[4, 0.5, -0.25, 1.5, 0.0])),
+    (CmdMsg, dict(next=[[4, 0.5, -0.25, 1.5]])),
+    (CmdMsg, dict(next={"seq": 4, "x": 0.5, "y": -0.25, "t": 1.5})),
+    (CmdMsg, dict(next=4)),
     # wrong types
     (StateMsg, dict(q="1,2")),
     (StateMsg, dict(obs="none")),
     (CmdMsg, dict(srm=1)),  # int where a bool belongs
     (CmdMsg, dict(trig="yes")),
+    (RxMsg, dict(q="1,2")),
+    (CmdMsg, dict(next="4,0.5,-0.25,1.5")),
     (CtlMsg, dict(cmd="restart")),
     (CtlMsg, dict(reason="x" * 201)),
     (StatusMsg, dict(kind="bogus")),
@@ -182,6 +238,7 @@ SCHEMA_CASES = [
     (RxMsg, dict(poses=[["2", 3, 1, 0.5, 0.5]])),
     (PoseMsg, dict(seq="1")),
     (CmdMsg, dict(rej="0")),
+    (CmdMsg, dict(next=["4", 0.5, -0.25, 1.5])),
     (StatusMsg, dict(ticks="3")),
     # floats (and bools) where ints belong
     (StateMsg, dict(id=2.0)),
@@ -190,6 +247,8 @@ SCHEMA_CASES = [
     (RxMsg, dict(poses=[[2, 3.0, 1, 0.5, 0.5]])),
     (PoseMsg, dict(seq=1.5)),
     (CmdMsg, dict(rx=[[2.0, 1]])),
+    (CmdMsg, dict(next=[4.0, 0.5, -0.25, 1.5])),
+    (CmdMsg, dict(next=[True, 0.5, -0.25, 1.5])),
     # NaN and inf where finite floats belong
     (StateMsg, dict(q=[NAN, 0.0])),
     (StateMsg, dict(q=[0.0, INF])),
@@ -199,6 +258,15 @@ SCHEMA_CASES = [
     (PoseMsg, dict(q=[INF, INF])),
     (CmdMsg, dict(u=[NAN, NAN])),
     (CmdMsg, dict(u=[0.0, -INF])),
+    (RxMsg, dict(q=[NAN, 0.0])),
+    (RxMsg, dict(q=[0.0, -INF])),
+    (RxMsg, dict(obs=[[0.0, NAN]])),
+    (CmdMsg, dict(next=[4, NAN, -0.25, 1.5])),
+    (CmdMsg, dict(next=[4, 0.5, NAN, 1.5])),
+    (CmdMsg, dict(next=[4, 0.5, -0.25, NAN])),
+    (CmdMsg, dict(next=[4, INF, -0.25, 1.5])),
+    (CmdMsg, dict(next=[4, 0.5, -INF, 1.5])),
+    (CmdMsg, dict(next=[4, 0.5, -0.25, INF])),
     # out of range
     (StateMsg, dict(id=0)),
     (StateMsg, dict(id=wire.MAX_AGENTS + 1)),
@@ -206,6 +274,9 @@ SCHEMA_CASES = [
     (StateMsg, dict(k=1 << 63)),
     (PoseMsg, dict(seq=-1)),
     (RxMsg, dict(poses=[[0, 3, 1, 0.5, 0.5]])),
+    (RxMsg, dict(k=-1)),
+    (CmdMsg, dict(next=[-1, 0.5, -0.25, 1.5])),
+    (CmdMsg, dict(next=[1 << 63, 0.5, -0.25, 1.5])),
     # envelope
     (StateMsg, dict(v=2)),
     (StateMsg, dict(v="1")),
@@ -225,11 +296,15 @@ def test_a_message_decoded_as_another_kind_is_a_schema_reject():
     pose = wire.encode(PoseMsg(id=1, k=0, seq=1, q=(0.0, 0.0), t=0.0))
     assert reject_reason(pose, CmdMsg) == "schema"
     assert reject_reason(pose, StateMsg) == "schema"
+    # a state (tick 0) is not an rx: it has no poses field but the kind differs, and vice versa
+    state = wire.encode(StateMsg(id=1, k=0, q=(0.0, 0.0)))
+    assert reject_reason(state, RxMsg) == "schema"
+    assert reject_reason(wire.encode(RxMsg(id=1, k=0, q=(0.0, 0.0))), StateMsg) == "schema"
 
 
 def test_id_mismatch_with_the_key():
-    for msg in (StateMsg(id=2, k=1, q=(0.0, 0.0)), RxMsg(id=2, k=1), PoseMsg(id=2, k=1, seq=1, q=(0.0, 0.0), t=0.0),
-                CmdMsg(id=2, k=1, u=(0.0, 0.0))):
+    for msg in (StateMsg(id=2, k=1, q=(0.0, 0.0)), RxMsg(id=2, k=1, q=(0.0, 0.0)), PoseMsg(id=2, k=1, seq=1, q=(0.0, 0.0), t=0.0),
+                CmdMsg(id=2, k=1, u=(0.0, 0.0)), CmdMsg(id=2, k=1, u=(0.0, 0.0), next=(2, 0.0, 0.0, 0.0))):
         assert reject_reason(wire.encode(msg), type(msg), agent_from_key=3) == "id_mismatch"
         assert wire.decode(wire.encode(msg), type(msg), agent_from_key=2) == msg
 
