@@ -69,6 +69,7 @@ class Inbox:
         self.late: Counter[int] = Counter()
         self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
         self.late_cmds: list = []  # commands that came after their tick: accounted, not applied
+        self.stopping = False  # a stop request ends any wait at once
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
         with self.cond:
@@ -109,7 +110,7 @@ class Inbox:
     def wait(self, until: float) -> dict[int, object]:
         """Block until every expected agent answered or the monotonic time ``until``."""
         with self.cond:
-            while not (self.round.expected - self.dead) <= self.round.got.keys():
+            while not self.stopping and not (self.round.expected - self.dead) <= self.round.got.keys():
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     break
@@ -158,6 +159,7 @@ class World:
             self.stop_reason = msg.reason or "stopped by supervisor"
             self.stop_requested.set()
             with self.inbox.cond:
+                self.inbox.stopping = True
                 self.inbox.cond.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
