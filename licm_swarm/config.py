@@ -359,13 +359,20 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     return scenario.model_dump(mode="json")
 
 
-def load_json(path: Path) -> Scenario:
-    """Load a resolved scenario written by :func:`scenario_to_dict` (e.g. a run's scenario.json)."""
+def read_json(path: Path) -> dict[str, Any]:
+    """Read a JSON scenario (e.g. a run's scenario.json); failures become a one-line :class:`ConfigError`."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: cannot read JSON: {exc}") from None
-    return validate(data, str(path))
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a scenario is a JSON object")
+    return data
+
+
+def load_json(path: Path) -> Scenario:
+    """Load a resolved scenario written by :func:`scenario_to_dict` (e.g. a run's scenario.json)."""
+    return validate(read_json(path), str(path))
 

@@ -9,7 +9,6 @@ agents; :func:`resolve` turns a ``--shape``/``--config``/``--set`` triple into a
 
 from __future__ import annotations
 
-import json
 import math
 from importlib import resources
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from licm_swarm.config import ConfigError, Scenario, apply_overrides, read_toml, validate
+from licm_swarm.config import ConfigError, Scenario, apply_overrides, read_json, read_toml, validate
 
 PAPER_SHAPES = ("triangle", "square", "hexagon")
 GENERATED_SHAPES = ("polygon", "line", "wedge", "grid")
@@ -168,15 +167,8 @@ def resolve(
     if config is not None and shape is not None:
         raise ConfigError("give --shape or --config, not both")
     if config is not None:
-        if config.suffix == ".json":  # a resolved scenario, e.g. a run directory's scenario.json
-            try:
-                data = json.loads(config.read_text(encoding="utf-8"))
-            except FileNotFoundError:
-                raise ConfigError(f"{config}: no such file") from None
-            except (OSError, ValueError) as exc:
-                raise ConfigError(f"{config}: cannot read JSON: {exc}") from None
-        else:
-            data = read_toml(config)
+        # a resolved scenario (a run directory's scenario.json) or a TOML file
+        data = read_json(config) if config.suffix == ".json" else read_toml(config)
         source = str(config)
     else:
         shape = shape or "triangle"
