@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workdir", type=Path, default=None, help="where run directories go (default a temporary directory)")
     p.add_argument("--keep", action="store_true", help="keep the run directories")
     p.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
-                   help="before each measurement wait up to SECONDS for the cores to be under 25%% busy")
+                   help="before each measurement wait up to SECONDS for the cores to be under 15%% busy")
     args = p.parse_args(argv)
     sections = tuple(s.strip() for s in args.only.split(",") if s.strip())
     unknown = [s for s in sections if s not in SECTIONS]

@@ -2,8 +2,8 @@
 
 ``python -m licm_swarm.bench.bare --mode peer --connect EP --listen tcp/127.0.0.1:0``
 
-It imports numpy, scipy (and ``scipy.spatial``, which the world and agents use), msgpack,
-pydantic and zenoh (or only the modules given with ``--imports``), opens a Zenoh session with the given endpoints (the agents' own helper,
+It imports numpy, scipy (the package only: its submodules load lazily), msgpack, pydantic and
+zenoh (or only the modules given with ``--imports``), opens a Zenoh session with the given endpoints (the agents' own helper,
 :func:`licm_swarm.zsession.open_session`), declares nothing, and sleeps until SIGTERM.
 """
 
@@ -15,7 +15,7 @@ import signal
 import sys
 import time
 
-DEPENDENCIES = ("numpy", "scipy", "scipy.spatial", "msgpack", "pydantic", "zenoh")
+DEPENDENCIES = ("numpy", "scipy", "msgpack", "pydantic", "zenoh")
 
 
 def main(argv: list[str] | None = None) -> int:

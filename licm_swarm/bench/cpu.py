@@ -10,13 +10,23 @@ from dataclasses import dataclass
 _TICK = os.sysconf("SC_CLK_TCK")
 
 
-def _stat() -> tuple[float, float]:
-    """(busy, total) CPU seconds of the whole machine since boot, from ``/proc/stat``."""
+def _fields() -> list[int]:
     with open("/proc/stat") as f:
-        fields = [int(x) for x in f.readline().split()[1:]]
+        return [int(x) for x in f.readline().split()[1:]]
+
+
+def _stat() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine since boot, from ``/proc/stat`` (steal excluded:
+    time the hypervisor gave to other guests is neither ours nor idle)."""
+    fields = _fields()
     idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-    total = sum(fields[:8])  # user nice system idle iowait irq softirq steal
+    total = sum(fields[:7])  # user nice system idle iowait irq softirq
     return (total - idle) / _TICK, total / _TICK
+
+
+def _steal() -> float:
+    fields = _fields()
+    return fields[7] / _TICK if len(fields) > 7 else 0.0
 
 
 def _own() -> float:
@@ -32,10 +42,12 @@ class Meter:
 
     busy0: float = 0.0
     own0: float = 0.0
+    steal0: float = 0.0
     t0: float = 0.0
 
     def start(self) -> Meter:
         self.busy0, _ = _stat()
+        self.steal0 = _steal()
         self.own0 = _own()
         self.t0 = time.monotonic()
         return self
@@ -45,7 +57,9 @@ class Meter:
         wall = time.monotonic() - self.t0
         foreign = max(0.0, (busy - self.busy0) - (_own() - self.own0))
         cores = os.cpu_count() or 1
-        return {"foreign_cpu_s": round(foreign, 2), "foreign_cpu_frac": round(foreign / (wall * cores), 3) if wall > 0 else 0.0}
+        steal = _steal() - self.steal0  # a virtual machine's vCPUs taken away by the host
+        return {"foreign_cpu_s": round(foreign, 2), "foreign_cpu_frac": round(foreign / (wall * cores), 3) if wall > 0 else 0.0,
+                "steal_frac": round(steal / (wall * cores), 3) if wall > 0 else 0.0}
 
 
 def busy_fraction(seconds: float = 1.0) -> float:

@@ -3,8 +3,9 @@
 One publisher process puts a tick number on ``bench/<run>/tick``; each of N answering processes
 echoes it on ``bench/<run>/reply/<i>``; the publisher waits for all N replies (callback counts,
 main loop waits on a condition, as the world's inbox does), then sends the next tick.  Nothing
-else runs: no msgpack, no validation, no physics.  The emulator does this twice per tick (state
--> pose, rx -> cmd), so its ceiling is about half the floor.
+else runs: no msgpack, no validation, no physics.  Each round of the emulator's tick (world ->
+every agent -> world) costs at least one such barrier: a tick of two rounds (state -> pose,
+rx -> cmd) can reach at most about half the floor, a one-round tick the floor itself.
 
 Run as a module, this file is the child processes themselves::
 
@@ -152,10 +153,20 @@ def _publish(args: argparse.Namespace) -> int:
             cpu0 = time.process_time()
             t0 = time.perf_counter()
             end = t0 + args.duration if args.duration > 0 else math.inf
+            period = 1.0 / args.rate if args.rate > 0 else 0.0
+            next_tick = t0
+            overruns = 0
             while (args.ticks <= 0 or len(lat) < args.ticks) and time.perf_counter() < end:
                 t = time.perf_counter()
                 timeouts += not one_tick()
                 lat.append(time.perf_counter() - t)
+                if period:  # fixed rate, as the realtime clock: sleep to the next tick, count ticks that start late
+                    next_tick += period
+                    pause = next_tick - time.perf_counter()
+                    if pause > 0:
+                        time.sleep(pause)
+                    else:
+                        overruns += 1
             elapsed = time.perf_counter() - t0
             cpu = time.process_time() - cpu0
         finally:
@@ -170,6 +181,11 @@ def _publish(args: argparse.Namespace) -> int:
         "ticks": len(lat), "seconds": elapsed, "ticks_per_s": len(lat) / elapsed if elapsed > 0 else None,
         "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": lat[-1] * 1e3, "timeouts": timeouts, "stray_replies": barrier.stray,
         "startup_s": startup_s, "publisher_cpu_ms_per_tick": cpu * 1e3 / len(lat) if lat else None,
+        **({"rate_hz": args.rate, "overruns": overruns,
+            # the realtime world waits 0.45 of a period for the poses and until 0.95 for the commands:
+            # a barrier slower than these would be a late pose round / a late command round there
+            "over_045_period": sum(x > 0.45 * period for x in lat), "over_095_period": sum(x > 0.95 * period for x in lat),
+            "real_time_factor": len(lat) * period / elapsed if elapsed > 0 else None} if period else {}),
     }), flush=True)
     return 0
 
@@ -189,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tick-timeout", type=float, default=2.0)
     p.add_argument("--startup-timeout", type=float, default=120.0)
     p.add_argument("--callbacks", choices=["indirect", "direct"], default="indirect")
+    p.add_argument("--rate", type=float, default=0.0, help="ticks per second (0: as fast as the barrier goes)")
     args = p.parse_args(argv)
     from licm_swarm.proc import become_supervised_child
 
@@ -208,7 +225,7 @@ def child_env() -> dict[str, str]:
 
 
 def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int = 0, warmup: int = 100,
-            startup_timeout: float = 120.0, callbacks: str = "indirect") -> dict:
+            startup_timeout: float = 120.0, callbacks: str = "indirect", rate: float = 0.0) -> dict:
     """Ticks/s of the barrier with ``n`` answering processes; every child is gone on return."""
     from licm_swarm.bench.procs import group
     from licm_swarm.zsession import free_port
@@ -223,6 +240,7 @@ def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int
     with group() as g:
         pub = g.python(module, "publish", "--run", run, "--n", str(n), *pub_args, "--duration", str(duration),
                        "--ticks", str(ticks), "--warmup", str(warmup), "--startup-timeout", str(startup_timeout), "--callbacks", callbacks,
+                       "--rate", str(rate),
                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
         for i in range(1, n + 1):
             g.python(module, "answer", "--run", run, "--id", str(i), *ans_args, "--callbacks", callbacks, env=env)

@@ -4,7 +4,8 @@
 
 One world (:class:`licm_swarm.world.node.World`, no session opened), N transport-free agent
 brains and the supervisor's telemetry path run the tick's data path exactly as the processes do
-(same functions, same payloads), each piece timed with ``perf_counter``.  What is left out is
+(same functions, same payloads), each piece timed with ``perf_counter``.  It follows the
+two-round tick (state -> pose, rx -> cmd) of commit 3894fb0.  What is left out is
 Zenoh itself (puts, the callback thread hop, the inbox's condition wake-ups), which the floor
 section measures.  This is a diagnostic: it calls internal APIs and may need updating with them.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import inspect
 import json
 import sys
 import tempfile
@@ -79,13 +81,18 @@ def measure(n: int, ticks: int = 300, warm: int = 150) -> dict:
     links = LinkStats(n)
     leader = world.form.leader
     bodies = np.zeros(0, dtype=np.int64)
+    vectorised_sensing = next(iter(inspect.signature(world.sensed_obstacles).parameters)) == "alive"
     try:
         for tick in range(ticks):
             alive = world.alive.copy()
             waited = set(range(1, n + 1))
             # world 1: state messages
             with timed("world: sensed_obstacles (N agents)"):
-                obs = [world.sensed_obstacles(world.q[i], bodies) for i in range(n)]
+                if vectorised_sensing:  # sensed_obstacles(alive, bodies) -> {agent index: [[x, y], ...]}
+                    sensed = world.sensed_obstacles(alive, bodies)
+                    obs = [sensed.get(i, []) for i in range(n)]
+                else:  # sensed_obstacles(q_i, bodies) -> [[x, y], ...], one agent per call
+                    obs = [world.sensed_obstacles(world.q[i], bodies) for i in range(n)]
             with timed("world: encode state (N msgpack)"):
                 states = [wire.encode_raw({"v": 1, "kind": "state", "id": i + 1, "k": tick,
                                            "q": [float(world.q[i, 0]), float(world.q[i, 1])], "obs": obs[i]}) for i in range(n)]
@@ -194,7 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=300)
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    results = [measure(n, args.ticks) for n in args.agents]
+    try:
+        results = [measure(n, args.ticks) for n in args.agents]
+    except Exception as exc:  # noqa: BLE001 - internal APIs moved: say so in one line
+        print(f"hotspots: the tick's internals changed ({type(exc).__name__}: {exc}); this diagnostic follows the "
+              "two-round tick (state -> pose, rx -> cmd) of commit 3894fb0 and needs updating", file=sys.stderr)
+        return 2
     from rich.table import Table
 
     from licm_swarm.bench.report import console

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -25,6 +26,35 @@ from pathlib import Path
 from licm_swarm.bench import emulator
 from licm_swarm.bench.floor import cpu_seconds
 from licm_swarm.bench.procs import Group, pid_alive
+
+_TCK = os.sysconf("SC_CLK_TCK")
+THREADS_OF = ("world", "agent-1", "supervisor")  # per-thread split for these
+
+
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds of ``pid`` by thread kind: ``python`` (the main thread and Zenoh's Python callback
+    threads) and Zenoh's runtime threads by pool (``rx``, ``tx``, ``net``, ``acc``, ``app``)."""
+    out: dict[str, float] = collections.defaultdict(float)
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return {}
+    for t in tasks:
+        try:
+            comm = (t / "comm").read_text().strip()
+            fields = (t / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        kind = "python" if comm.startswith("python") else comm.split("-")[0]
+        out[kind] += (int(fields[11]) + int(fields[12])) / _TCK
+    return dict(out)
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
 
 
 def _csv_ticks(path: Path, n: int) -> int:
@@ -48,24 +78,36 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
         t0 = time.monotonic()
         tick0 = _csv_ticks(csv, n)
         cpu0 = {k: cpu_seconds(p) for k, p in pids.items()}
+        thr0 = {k: thread_cpu(pids[k]) for k in THREADS_OF}
         spies = {}
         if py_spy is not None:
             exe = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
             py_spy.mkdir(parents=True, exist_ok=True)
             for name in ("world", "agent-1", "supervisor"):
-                args = [exe, "record", "--pid", str(pids[name]), "--rate", str(rate), "--format", "raw", "--nonblocking",
+                # --gil: only the thread holding the GIL, i.e. where Python code runs (idle callback
+                # threads parked in Zenoh's native recv would otherwise count as busy)
+                args = [exe, "record", "--pid", str(pids[name]), "--rate", str(rate), "--format", "raw", "--nonblocking", "--gil",
                         "--output", str(py_spy / f"{name}.txt")]
                 if spy_seconds:
                     args += ["--duration", str(int(spy_seconds))]
                 spies[name] = g.start(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         last = dict(cpu0)
+        thr1 = dict(thr0)
+        thr_ticks = 0
+        size = _size(csv)
         while any(pid_alive(p) for k, p in pids.items() if k != "supervisor"):
             for k, p in pids.items():
                 c = cpu_seconds(p)
                 if c is not None:
                     last[k] = c
+            if _size(csv) != size:  # new ticks were written: the threads are still ticking, take their split now
+                size = _size(csv)
+                snap = {k: thread_cpu(pids[k]) for k in THREADS_OF}
+                if all(snap.values()):
+                    thr1, thr_ticks = snap, _csv_ticks(csv, n) - tick0
             time.sleep(0.02)
-        state.update(t0=t0, tick0=tick0, cpu0=cpu0, cpu1=last, wall=time.monotonic() - t0)
+        state.update(t0=t0, tick0=tick0, cpu0=cpu0, cpu1=last, wall=time.monotonic() - t0, thr0=thr0, thr1=thr1,
+                     thr_ticks=thr_ticks)
         for s in spies.values():
             try:
                 s.wait(timeout=20)  # py-spy writes its file when the target exits
@@ -77,8 +119,15 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
     summary["_pids"] = m.get("_pids", [])
     summary["metrics"] = m
     if py_spy is not None:
-        summary["py_spy"] = {name: top_functions(py_spy / f"{name}.txt") for name in ("world", "agent-1", "supervisor")
-                             if (py_spy / f"{name}.txt").exists()}
+        spy = {}
+        for name in ("world", "agent-1", "supervisor"):
+            path = py_spy / f"{name}.txt"
+            if path.exists():
+                t = top_functions(path)
+                # samples are taken at `rate` per second of wall time while the GIL is held
+                t["gil_ms_per_tick"] = t["samples"] / rate * 1e3 / max(1, summary.get("ticks_in_window") or 1)
+                spy[name] = t
+        summary["py_spy"] = spy
     return summary
 
 
@@ -97,7 +146,16 @@ def cpu_summary(n: int, topology: str, m: dict, state: dict) -> dict:
                             "all_agents": sum(agents), "total": sum(per_tick.values())},
         "per_process_cpu_ms_per_tick": per_tick,
     }
+    k = state.get("thr_ticks") or 0
+    if k > 0:
+        summary["threads_ms_per_tick"] = {
+            name: {kind: round((state["thr1"][name].get(kind, 0.0) - state["thr0"][name].get(kind, 0.0)) * 1e3 / k, 3)
+                   for kind in sorted(state["thr1"][name])} for name in THREADS_OF if state["thr0"].get(name)}
     return summary
+
+
+# leaf frames of threads that wait (py-spy may count them as active when they block in native code)
+IDLE_LEAVES = {"Thread.run", "Condition.wait", "Event.wait", "Popen._wait", "_wait_for_tstate_lock", "select", "sleep"}
 
 
 def top_functions(path: Path, top: int = 25) -> dict:
@@ -112,7 +170,8 @@ def top_functions(path: Path, top: int = 25) -> dict:
         c = int(count)
         total += c
         frames = [f for f in stack.split(";") if f and not f.startswith("thread") and not f.startswith("process")]
-        if not frames:
+        if not frames or frames[-1].split(" (")[0] in IDLE_LEAVES:
+            total -= c  # a thread blocked in a wait: not work
             continue
         own[_short(frames[-1])] += c
         for f in {_short(f) for f in frames}:

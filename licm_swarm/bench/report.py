@@ -21,10 +21,11 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
         ("world CPU ms/tick", "world_cpu_ms_per_tick", ".2f"), ("agent CPU ms/tick", "agent_cpu_ms_per_tick", ".2f"),
         ("supervisor CPU ms/tick", "supervisor_cpu_ms_per_tick", ".2f"), ("total CPU ms/tick", "total_cpu_ms_per_tick", ".1f"),
     ]),
-    "realtime": ("Realtime emulator", [
-        ("N", "n", "d"), ("Hz", "rate_hz", "g"), ("ticks", "ticks", "d"), ("real-time factor", "real_time_factor", ".4f"),
-        ("late cmds", "late_cmds", "d"), ("overruns", "overruns", "d"), ("incidental loss", "incidental_loss", "d"),
-        ("complete", "complete", "s"),
+    "realtime": ("Realtime clock: the emulator, and the floor's barrier at the same rate (late rounds: barrier > 0.95 period)", [
+        ("kind", "kind", "s"), ("N", "n", "d"), ("Hz", "rate_hz", "g"), ("ticks", "ticks", "d"),
+        ("real-time factor", "real_time_factor", ".4f"), ("late cmds", "late_cmds", "d"), ("late rounds", "late_rounds", "d"),
+        ("overruns", "overruns", "d"), ("incidental loss", "incidental_loss", "d"), ("p99 ms", "p99_ms", ".2f"),
+        ("max ms", "max_ms", ".1f"), ("complete", "complete", "s"),
     ]),
     "engine": ("In-process engine, polygon among random obstacles", [
         ("N", "n", "d"), ("obstacles", "obstacles", "d"), ("steps", "steps", "d"), ("steps/s", "steps_per_s", ",.1f"),
@@ -69,6 +70,8 @@ def table(section: str, rows: list[dict]) -> Table:
         note = f"error [{i + 1}]" if row.get("error") else ""
         if row.get("foreign_cpu_frac", 0) >= 0.1:
             note += f" others used {row['foreign_cpu_frac']:.0%} CPU"
+        if row.get("steal_frac", 0) >= 0.05:
+            note += f" steal {row['steal_frac']:.0%}"
         if row.get("leftover_processes"):
             note += f" leftover pids {row['leftover_processes']}"
         t.add_row(*[_fmt(row.get(key), spec) for _, key, spec in cols], note.strip())

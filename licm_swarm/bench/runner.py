@@ -34,6 +34,7 @@ class Plan:
     realtime_sizes: tuple[int, ...] = (6, 24)
     realtime_rates: tuple[float, ...] = (20.0, 50.0)
     realtime_seconds: float = 8.0  # k_max = rate * seconds
+    realtime_floor: bool = True  # also the floor's barrier at the same rates
     engine_steps: dict[int, int] = field(default_factory=lambda: {6: 2000, 100: 1000, 1000: 300, 5000: 100})
     memory_n: int = 6
     memory_k_max: int = 400
@@ -47,7 +48,7 @@ class Plan:
 FULL = Plan()
 QUICK = Plan(
     floor_sizes=(3, 6), floor_seconds=0.5, floor_direct_topologies=(), lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
-    realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, engine_steps={6: 200, 100: 100, 1000: 30},
+    realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, realtime_floor=False, engine_steps={6: 200, 100: 100, 1000: 30},
     memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5,
 )
 
@@ -112,7 +113,7 @@ class Runner:
     def _row(self, fn: Callable[[], dict], label: str, **keys: Any) -> dict:
         from licm_swarm.bench import cpu
 
-        busy_before = cpu.wait_quiet(self.wait_idle) if self.wait_idle > 0 else None
+        busy_before = cpu.wait_quiet(self.wait_idle, 0.15) if self.wait_idle > 0 else None
         t0 = time.monotonic()
         self.echo(f"  {label} ..." + (f" (cores {busy_before:.0%} busy before)" if busy_before is not None else ""))
         meter = cpu.Meter().start()
@@ -169,7 +170,7 @@ class Runner:
                     return {"n": n, "topology": topo, "k_max": k, **emulator.figures(s["metrics"]),
                             "world_cpu_ms_per_tick": c.get("world"), "agent_cpu_ms_per_tick": c.get("agent_mean"),
                             "supervisor_cpu_ms_per_tick": c.get("supervisor"), "total_cpu_ms_per_tick": c.get("total"),
-                            "_pids": s["_pids"]}
+                            "threads_ms_per_tick": s.get("threads_ms_per_tick"), "_pids": s["_pids"]}
 
                 rows.append(self._row(one, f"lockstep n={n} {topo} k_max={k}", n=n, topology=topo))
         floor = {(r["n"], r["topology"]): r.get("ticks_per_s") for r in self.results["sections"].get("floor", [])
@@ -191,9 +192,20 @@ class Runner:
 
                 def one(n: int = n, hz: float = hz, k: int = k) -> dict:
                     m = emulator.up(n, self._run_dir(f"realtime-{n}-{hz:g}"), k_max=k, clock="realtime", rate=hz)
-                    return {"n": n, "rate_hz": hz, "k_max": k, **emulator.figures(m), "_pids": m["_pids"]}
+                    return {"kind": "emulator", "n": n, "rate_hz": hz, "k_max": k, **emulator.figures(m), "_pids": m["_pids"]}
 
                 rows.append(self._row(one, f"realtime n={n} {hz:g} Hz k_max={k}", n=n, rate_hz=hz))
+        if p.realtime_floor:
+            from licm_swarm.bench import floor
+
+            # the same rates with nothing but Zenoh: how often does the bare barrier miss those deadlines?
+            for n in p.realtime_sizes:
+                for hz in p.realtime_rates:
+                    def one_floor(n: int = n, hz: float = hz) -> dict:
+                        r = floor.measure(n, "peer", duration=p.realtime_seconds, rate=hz, warmup=20)
+                        return {"kind": "floor", "late_rounds": r.get("over_095_period"), **r}
+
+                    rows.append(self._row(one_floor, f"realtime floor n={n} {hz:g} Hz", n=n, rate_hz=hz, kind="floor"))
         return rows
 
     def engine(self) -> list[dict]:
