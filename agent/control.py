@@ -354,6 +354,18 @@ def _repulsion_one(qx: float, qy: float, sources: FloatArray, action_range: floa
     return _row_sums(xs, ys)
 
 
+def saturate_one(ux: float, uy: float, v_max: float) -> tuple[float, float]:
+    """:func:`saturate` for one command in plain floats, operation for operation."""
+    if not (math.isfinite(ux) and math.isfinite(uy)):
+        ux = uy = 0.0
+    largest = max(abs(ux), abs(uy))
+    if largest > 1e150:
+        ux, uy = ux / largest, uy / largest
+    speed = _norm(ux, uy)
+    scale = v_max / speed if speed > v_max else 1.0
+    return ux * scale, uy * scale
+
+
 def _norm(x: float, y: float) -> float:
     return math.sqrt(x * x + y * y)
 
@@ -415,16 +427,7 @@ def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) ->
     else:
         gamx = gamy = 0.0
         new_state = state
-    # saturation
-    ux, uy = (gx + rx) + gamx, (gy + ry) + gamy
-    if not (math.isfinite(ux) and math.isfinite(uy)):
-        ux = uy = 0.0
-    largest = max(abs(ux), abs(uy))
-    if largest > 1e150:
-        ux, uy = ux / largest, uy / largest
-    speed = _norm(ux, uy)
-    scale = p.v_max / speed if speed > p.v_max else 1.0
-    u = np.array([[ux * scale, uy * scale]])
+    u = np.array([saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)])
     return ControlOutputs(
         u, new_state, np.array([triggered]), np.array([int(new_state.hold[0]) > 0]), np.array([[gx, gy]]), np.array([[rx, ry]])
     )

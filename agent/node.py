@@ -105,11 +105,12 @@ class AgentBrain:
         out = licm_commands(self.inputs(), self.srm, self.params)
         self.srm = out.srm
         u = out.u[0]
-        after = physics.step(self.q, out.u, self.dt, self.params.v_max)[0]
+        ux, uy = float(u[0]), float(u[1])
+        after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
-        return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [float(u[0]), float(u[1])],
+        return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [ux, uy],
                 "srm": bool(out.srm_active[0]), "trig": bool(out.triggered[0]), "rx": used, "rej": int(sum(self.rejects.values())),
-                "next": [self.seq, float(after[0]), float(after[1]), time.time()]}
+                "next": [self.seq, after[0], after[1], time.time()]}
 
     def inputs(self) -> ControlInputs:
         """What this agent knows now, as a batch of one (rows ordered by sender id)."""

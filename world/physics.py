@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from licm_swarm.agent.control import norm2, saturate
+from licm_swarm.agent.control import norm2, saturate, saturate_one
 
 
 def single_integrator(q: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -28,6 +28,13 @@ def step(q: np.ndarray, u: np.ndarray, dt: float, v_max: float, moving: np.ndarr
     if moving is not None:
         velocity = np.where(moving[:, None], velocity, 0.0)
     return q + dt * velocity
+
+
+def step_one(qx: float, qy: float, ux: float, uy: float, dt: float, v_max: float) -> tuple[float, float]:
+    """:func:`step` for one moving agent in plain floats, bit for bit (an agent predicts the pose
+    its command leads to with it, without numpy's per-call overhead)."""
+    vx, vy = saturate_one(ux, uy, v_max)
+    return qx + dt * vx, qy + dt * vy
 
 
 def within_range(q_a: np.ndarray, q_b: np.ndarray, radius: float) -> np.ndarray:

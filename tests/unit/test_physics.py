@@ -171,3 +171,16 @@ def test_arrived():
     assert arrived(np.array([14.375, 14.5]), t, 0.625) is True
     assert arrived(np.array([14.375, 14.5]), t, 0.624) is False
     assert arrived(np.array([-4.0, -2.0]), t, 0.1) is False
+
+
+def test_step_one_is_step_bit_for_bit():
+    """The agent's plain-float prediction and the world's batch integration give the same bits."""
+    from licm_swarm.world.physics import step, step_one
+
+    rng = np.random.default_rng(7)
+    q = rng.normal(0, 10, size=(500, 2))
+    u = np.concatenate([rng.normal(0, 0.05, size=(250, 2)), rng.normal(0, 5, size=(245, 2)),
+                        [[np.nan, 1.0], [np.inf, 0.0], [1e200, -1e200], [0.0, 0.0], [0.1, 0.0]]])
+    batch = step(q, u, 0.7, 0.1, np.ones(500, dtype=bool))
+    single = np.array([step_one(qx, qy, ux, uy, 0.7, 0.1) for (qx, qy), (ux, uy) in zip(q.tolist(), u.tolist())])
+    assert batch.tobytes() == single.tobytes()
