@@ -362,6 +362,7 @@ class World:
         self.running = True
         t_start = next_tick = time.monotonic()
         tick, reason, overruns, late_cmds = 0, "", 0, 0
+        missing: list[int] = []
         # where a tick's time goes: relay, send, wait for the commands, the rest
         phase_s = np.zeros(4)
         history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
@@ -422,11 +423,14 @@ class World:
                     time.sleep(sleep)
                 else:
                     overruns += 1
-        # final pose row
+        # final pose row; commands of the last tick that are still on their way are accounted there
+        if missing and reason != "interrupted":
+            time.sleep(min(0.2, deadline_s))
+        late_delivered, late_broadcasts = self._take_late_commands(history)
         final_leader = self.leader(self.alive.copy())
         self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, np.zeros((n, 2)),
                                          self.alive.copy(), np.zeros(n, dtype=bool), None, np.zeros((n, n), np.uint8),
-                                         np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64)))
+                                         np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64), late_delivered, late_broadcasts))
         wall = time.monotonic() - t_start
         self._status(
             "done", reason=reason, ticks=tick, wall_s=wall, ticks_per_s=tick / wall if wall > 0 else None,
