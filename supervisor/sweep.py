@@ -91,37 +91,50 @@ def collect(run_dir: Path, loss: float, delay: int) -> dict:
     except (OSError, ValueError):
         m = {}
     sent = m.get("sent") or 0
+    lost = (m.get("injected_loss") or 0) + (m.get("incidental_loss") or 0)  # not counting what is still in flight
     row = {c: m.get(c) for c in COLUMNS}
     row.update(loss=loss, delay=delay, complete=bool(m.get("complete")), arrived=bool(m.get("arrived")), run_dir=str(run_dir),
-               measured_loss_rate=round(1 - (m.get("delivered") or 0) / sent, 6) if sent else None)
+               measured_loss_rate=round(lost / sent, 6) if sent else None)
     return row
 
 
 def heatmaps(rows: list[dict], losses: list[float], delays: list[int], path: Path, name: str) -> None:
+    """Arrival tick, final formation error (log colour scale) and collisions over the grid."""
     import matplotlib
 
     matplotlib.use("Agg")
+    from matplotlib.colors import LogNorm, Normalize
     from matplotlib.figure import Figure
 
-    panels = [("arrival_tick", "arrival tick (blank: never)", "viridis"), ("formation_error_max", "final formation error", "magma"),
-              ("collisions", "collisions", "Reds")]
-    fig = Figure(figsize=(5.2 * len(panels), 4.4), layout="constrained")
-    for ax, (key, title, cmap) in zip(fig.subplots(1, len(panels)), panels):
+    def grid_of(key: str) -> np.ndarray:
         grid = np.full((len(losses), len(delays)), np.nan)
         for r in rows:
-            v = r.get(key)
-            if v is not None:
-                grid[losses.index(r["loss"]), delays.index(r["delay"])] = float(v)
-        im = ax.imshow(grid, cmap=cmap, origin="lower", aspect="auto")
+            if r.get(key) is not None:
+                grid[losses.index(r["loss"]), delays.index(r["delay"])] = float(r[key])
+        return grid
+
+    errors = grid_of("formation_error_max")
+    broken = errors > 0.1  # the leader may arrive while the formation has fallen apart
+    panels = [
+        ("arrival_tick", "leader's arrival tick (- never; * formation broken)", "viridis", None, "{:.0f}"),
+        ("formation_error_max", "final formation error (log scale)", "magma",
+         LogNorm(vmin=max(1e-3, np.nanmin(errors) if np.isfinite(errors).any() else 1e-3),
+                 vmax=max(1.0, np.nanmax(errors) if np.isfinite(errors).any() else 1.0)), "{:.3f}"),
+        ("collisions", "collisions", "Reds", Normalize(vmin=0, vmax=max(1.0, np.nanmax(grid_of("collisions")) if rows else 1.0)), "{:.0f}"),
+    ]
+    fig = Figure(figsize=(5.4 * len(panels), 4.6), layout="constrained")
+    for ax, (key, title, cmap, norm, fmt) in zip(fig.subplots(1, len(panels)), panels):
+        grid = grid_of(key)
+        im = ax.imshow(grid, cmap=cmap, norm=norm, origin="lower", aspect="auto")
         ax.set_xticks(range(len(delays)), [str(d) for d in delays])
         ax.set_yticks(range(len(losses)), [f"{l:g}" for l in losses])
         ax.set_xlabel("delay (ticks)")
         ax.set_ylabel("loss probability")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
         for (i, j), v in np.ndenumerate(grid):
-            ax.text(j, i, "-" if np.isnan(v) else (f"{v:.0f}" if key != "formation_error_max" else f"{v:.3f}"),
-                    ha="center", va="center", color="white" if not np.isnan(v) else "black", fontsize=9,
-                    bbox={"facecolor": "black", "alpha": 0.25, "pad": 1, "edgecolor": "none"})
+            text = "-" if np.isnan(v) else fmt.format(v) + ("*" if key == "arrival_tick" and broken[i, j] else "")
+            ax.text(j, i, text, ha="center", va="center", color="white", fontsize=9,
+                    bbox={"facecolor": "black", "alpha": 0.35, "pad": 1.5, "edgecolor": "none"})
         fig.colorbar(im, ax=ax, shrink=0.85)
-    fig.suptitle(f"{name}: loss x delay sweep")
+    fig.suptitle(f"{name}: loss x delay sweep ({len(rows)} emulator runs)")
     fig.savefig(path, dpi=110)
