@@ -26,6 +26,11 @@ class Broadcast:
     seq: int
     q: tuple[float, float]
 
+    @property
+    def wire_row(self) -> list:
+        """As an rx message lists it: [sender id (1-based), tick, seq, x, y]."""
+        return [self.sender + 1, self.tick, self.seq, self.q[0], self.q[1]]
+
 
 @dataclass(frozen=True)
 class TransmitResult:

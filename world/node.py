@@ -296,13 +296,13 @@ class World:
         Returns, per receiver, (sender, seq) -> sent tick of what it was given."""
         sensed = self.sensed_obstacles(alive, bodies)
         sent: dict[int, dict[tuple[int, int], int]] = {}
+        rows: dict[Broadcast, list] = {}  # one wire row per broadcast, shared by its receivers
+        q = self.q.tolist()
         for i in np.flatnonzero(alive).tolist():
             items = due.get(i, [])
             sent[i] = {(b.sender, b.seq): b.tick for b in items}
-            self.pub_rx[i].put(wire.encode_raw({
-                "v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": [float(self.q[i, 0]), float(self.q[i, 1])],
-                "obs": sensed[i], "poses": [[b.sender + 1, b.tick, b.seq, b.q[0], b.q[1]] for b in items],
-            }))
+            poses = [rows[b] if b in rows else rows.setdefault(b, b.wire_row) for b in items]
+            self.pub_rx[i].put(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": q[i], "obs": sensed[i], "poses": poses}))
         return sent
 
     def _apply_commands(self, tick: int, cmds: dict, alive: np.ndarray, sent: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -363,6 +363,7 @@ class World:
         t_start = next_tick = time.monotonic()
         tick, reason, overruns, late_cmds = 0, "", 0, 0
         missing: list[int] = []
+        pending: tuple | None = None  # arguments of the last tick's telemetry, sent during the next tick
         # where a tick's time goes: relay, send, wait for the commands, the rest
         phase_s = np.zeros(4)
         history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
@@ -387,6 +388,10 @@ class World:
             sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
             history[tick] = sent
             history.pop(tick - 256, None)
+            # the previous tick's telemetry goes out while the agents compute this tick's commands
+            if pending is not None:
+                self.pub_tel.put(self._telemetry(*pending))
+                pending = None
             t2 = time.monotonic()
             cmds = self.inbox.wait(t0 + 0.95 * period if realtime else time.monotonic() + deadline_s)
             t3 = time.monotonic()
@@ -401,8 +406,8 @@ class World:
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)
-            self.pub_tel.put(self._telemetry(tick, leader, u, alive, triggered, result, delivered, age, missing, time.monotonic() - t0, uplink_gaps,
-                                             late_delivered, late_broadcasts))
+            pending = (tick, leader, self.q, u, self.heading, alive, self.srm_active.copy(), triggered, result, delivered, age,
+                       missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts)
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
@@ -423,13 +428,15 @@ class World:
                     time.sleep(sleep)
                 else:
                     overruns += 1
+        if pending is not None:
+            self.pub_tel.put(self._telemetry(*pending))
         # final pose row; commands of the last tick that are still on their way are accounted there
         if missing and reason != "interrupted":
             time.sleep(min(0.2, deadline_s))
         late_delivered, late_broadcasts = self._take_late_commands(history)
         final_leader = self.leader(self.alive.copy())
-        self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, np.zeros((n, 2)),
-                                         self.alive.copy(), np.zeros(n, dtype=bool), None, np.zeros((n, n), np.uint8),
+        self.pub_tel.put(self._telemetry(tick, final_leader if final_leader is not None else self.form.leader, self.q, np.zeros((n, 2)),
+                                         self.heading, self.alive.copy(), self.srm_active.copy(), np.zeros(n, dtype=bool), None, np.zeros((n, n), np.uint8),
                                          np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64), late_delivered, late_broadcasts))
         wall = time.monotonic() - t_start
         self._status(
@@ -445,7 +452,8 @@ class World:
             self.stop_requested.wait(10.0)
         return 0 if reason in ("arrived", "k_max") or reason.startswith("leader lost") else 1
 
-    def _telemetry(self, tick: int, leader: int, u: np.ndarray, alive: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
+    def _telemetry(self, tick: int, leader: int, q: np.ndarray, u: np.ndarray, heading: np.ndarray, alive: np.ndarray,
+                   srm_active: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,
                    delivered: np.ndarray, age: np.ndarray, late: list[int], tick_s: float, uplink_gaps: np.ndarray,
                    late_delivered: np.ndarray | None = None, late_broadcasts: np.ndarray | None = None) -> bytes:
         """One tick for the supervisor: poses at tick k, applied commands, and per-link counts as (N, N) byte grids."""
@@ -457,9 +465,9 @@ class World:
 
         return wire.encode_raw({
             "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": leader,
-            "q": self.q.astype("<f8").tobytes(), "u": np.asarray(u, "<f8").tobytes(),
-            "heading": self.heading.astype("<f8").tobytes(), "alive": alive.astype(np.uint8).tobytes(),
-            "srm": self.srm_active.astype(np.uint8).tobytes(), "trig": triggered.astype(np.uint8).tobytes(),
+            "q": q.astype("<f8").tobytes(), "u": np.asarray(u, "<f8").tobytes(),
+            "heading": heading.astype("<f8").tobytes(), "alive": alive.astype(np.uint8).tobytes(),
+            "srm": srm_active.astype(np.uint8).tobytes(), "trig": triggered.astype(np.uint8).tobytes(),
             "in_range": grid(result.in_range if result else None), "sent": grid(result.sent if result else None),
             "dropped": grid(result.dropped if result else None), "delivered": delivered.astype(np.uint8).tobytes(),
             "age": age.astype("<i4").tobytes(), "uplink_gaps": uplink_gaps.astype("<i8").tobytes(),

@@ -372,8 +372,9 @@ def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit", thre
     The world opens the round before it publishes and then blocks in Inbox.wait for the commands;
     ``threaded=False`` answers inside ``put`` (the reply is in the inbox before ``put`` returns),
     ``threaded=True`` answers from one worker thread (in order), so the world really waits and is
-    woken by the offers, as with Zenoh callbacks.  ``on_telemetry(world, run, record)`` sees each
-    unpacked telemetry record (in the world's thread, when every command of the tick is in);
+    woken by the offers, as with Zenoh callbacks.  ``on_telemetry(world, run, {"k": k})`` runs in
+    the world's thread between ticks k and k + 1 - every command of tick k is in, nothing of tick
+    k + 1 is out (the world publishes tick k's telemetry later, while the agents compute k + 1);
     ``tamper(agent, reply)`` may replace a reply on its way to the world (the trace keeps the original)."""
     from licm_swarm.world.node import World
     from licm_swarm.zsession import Endpoints
@@ -417,10 +418,16 @@ def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit", thre
             world.stop_requested.set()  # the supervisor's "stop" after the done status
 
     def tel(data: bytes) -> None:
-        record = msgpack.unpackb(data)
-        run.telemetry.append(record)
-        if on_telemetry is not None:
-            on_telemetry(world, run, record)
+        run.telemetry.append(msgpack.unpackb(data))
+
+    apply_membership = world._apply_membership
+
+    def between_ticks(tick: int) -> None:  # the world calls this first thing in every tick
+        if on_telemetry is not None and tick >= 1:
+            on_telemetry(world, run, {"k": tick - 1})
+        apply_membership(tick)
+
+    world._apply_membership = between_ticks
 
     world.pub_state = [to_agent(a, wire.StateMsg, lambda b, m: b.on_state(m), keys.pose) for a in range(1, n + 1)]
     world.pub_rx = [to_agent(a, wire.RxMsg, lambda b, m: b.on_rx(m), keys.cmd) for a in range(1, n + 1)]
