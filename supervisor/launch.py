@@ -226,7 +226,7 @@ class Supervisor:
         t_up = time.monotonic()
         try:
             session, child_ep = self._open_network()
-            subs = [
+            self._subscriptions = [  # kept referenced for the whole run
                 session.declare_subscriber(self.keys.telemetry, self._on_sample("telemetry")),
                 session.declare_subscriber(self.keys.status, self._on_sample("status")),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True),

@@ -52,7 +52,7 @@ def test_agents_act_on_poses_exactly_d_ticks_old(run_cli, tmp_path):
     code, text = up(run_cli, out, "--shape", "hexagon", "--delay", "3", "--set", "stop.k_max=120")
     assert code == 0, text
     with np.load(out / "links.npz") as z:
-        delivered, age, ticks = z["delivered"], z["age"], z["tick"]
+        delivered, age = z["delivered"], z["age"]
     assert delivered[:3].sum() == 0  # nothing can arrive before the first broadcast is 3 ticks old
     ages = age[delivered.astype(bool)]
     assert len(ages) > 1000 and set(ages.tolist()) == {3}
