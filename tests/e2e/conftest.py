@@ -16,6 +16,18 @@ import pytest
 CLI = [sys.executable, "-m", "licm_swarm.cli"]
 
 
+def kill_process_group(popen: subprocess.Popen) -> None:
+    """SIGKILL the process group a test started (``start_new_session=True``) and reap its leader."""
+    try:
+        os.killpg(popen.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    try:
+        popen.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        pass
+
+
 class Proc:
     """A started command; ``wait`` returns (code, stdout, stderr)."""
 
@@ -31,14 +43,7 @@ class Proc:
         return self.popen.returncode, out, err
 
     def kill_group(self) -> None:
-        try:
-            os.killpg(self.popen.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        try:
-            self.popen.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
+        kill_process_group(self.popen)
 
 
 @pytest.fixture

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.e2e.conftest import pid_alive, trajectory, wait_for
+from tests.e2e.conftest import kill_process_group, pid_alive, trajectory, wait_for
 
 BIN = Path(sys.executable).parent
 LICM = BIN / "licm-swarm"
@@ -72,14 +72,7 @@ class Role:
         return self.log_path.read_text(errors="replace")
 
     def kill_group(self) -> None:
-        try:
-            os.killpg(self.popen.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        try:
-            self.popen.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
+        kill_process_group(self.popen)
 
 
 class Lan:
