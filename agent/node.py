@@ -8,8 +8,8 @@ command leads to, by the world's own integration function.  Tick 0 starts with `
 answered by the first broadcast ``pose(0)``.
 
 A neighbour whose latest pose is older than ``channel.stale_after`` ticks is dropped.  Every
-payload is validated; a bad one is counted and ignored.  The work is small, so it runs in the
-Zenoh callback itself (no thread hop on the hot path).
+payload is validated; a bad one is counted and ignored.  The work is small (about 60 us), so it
+runs in the subscriber's callback, with no further hand-off to another Python thread.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ import numpy as np
 import zenoh
 
 from licm_swarm import wire
-from licm_swarm.formation import Formation
-from licm_swarm.world import physics
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import ConfigError, Scenario, load_json
+from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child
+from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
 
 

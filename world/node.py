@@ -36,8 +36,8 @@ import zenoh
 from scipy.spatial import cKDTree
 
 from licm_swarm import engine, wire
-from licm_swarm.formation import Formation
 from licm_swarm.config import ConfigError, Scenario, load_json
+from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child
 from licm_swarm.world import physics
 from licm_swarm.world.channel import Broadcast, Channel, LinkConditions, TransmitResult
