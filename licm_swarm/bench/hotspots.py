@@ -3,25 +3,29 @@
 ``python -m licm_swarm.bench.hotspots [--agents 6 24] [--ticks 300]``
 
 One world (:class:`licm_swarm.world.node.World`, no session opened), N transport-free agent
-brains and the supervisor's telemetry path run the tick's data path exactly as the processes do
-(same functions, same payloads), each piece timed with ``perf_counter``.  It follows the
-two-round tick (state -> pose, rx -> cmd) of commit 3894fb0.  What is left out is
-Zenoh itself (puts, the callback thread hop, the inbox's condition wake-ups), which the floor
-section measures.  This is a diagnostic: it calls internal APIs and may need updating with them.
+brains and the supervisor's telemetry path run the tick's data path as the processes do (same
+functions, same payloads), each piece timed with ``perf_counter``.  It follows the one-round tick
+of commit 80cd99f (as in 4eea987): tick 0 is ``state(0)`` -> ``pose(0)`` (run once, untimed, through
+``World._first_broadcasts``); every tick ``k`` then is the relay through the channel, ``rx(k)`` built
+and encoded per agent (``World._send_ticks``), the agent's decode + ``on_rx`` + encode of ``cmd(k)``
+(which carries its broadcast for ``k + 1``), the world's decode of the commands (``Inbox.offer``),
+``_apply_commands`` and ``_take_late_commands``, the telemetry (``World._telemetry``; the world
+publishes it during the next tick, the cost is the same), the supervisor's ``decode_telemetry``,
+``RunWriter.record`` and ``LinkStats.add``, and the integration.  The first 50 ticks warm up
+untimed; the "of which" rows are timed inside the real calls by thin wrappers.  Left out is Zenoh itself
+(puts, the callback thread hop, the inbox's condition wake-ups), which the floor section measures.
+This is a diagnostic: it calls internal APIs and may need updating with them.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import inspect
 import json
 import sys
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 
 class _Payload:
@@ -40,11 +44,33 @@ class _Sample:
         self.payload = _Payload(data)
 
 
-def measure(n: int, ticks: int = 300, warm: int = 150) -> dict:
+class _Capture:
+    """Stands in for a world publisher: keeps the last payload ``put``."""
+
+    def __init__(self) -> None:
+        self.data = b""
+
+    def put(self, data: bytes) -> None:
+        self.data = data
+
+
+class _Loopback:
+    """A tick-0 ``state`` publisher: the agent answers at once and its ``pose`` goes into the world's inbox."""
+
+    def __init__(self, brain, world, wire) -> None:
+        self.brain, self.world, self.wire = brain, world, wire
+
+    def put(self, data: bytes) -> None:
+        reply = self.brain.on_state(self.wire.decode(data, self.wire.StateMsg, self.brain.id))
+        if reply is not None:
+            self.world.inbox.offer(_Sample(self.world.keys.pose(self.brain.id), self.wire.encode_raw(reply)))
+
+
+def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -> dict:
     import numpy as np
 
     from licm_swarm import engine, wire
-    from licm_swarm.agent.control import licm_commands
+    from licm_swarm.agent import node as agent_node
     from licm_swarm.agent.node import AgentBrain
     from licm_swarm.scenarios import resolve
     from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
@@ -60,125 +86,147 @@ def measure(n: int, ticks: int = 300, warm: int = 150) -> dict:
         eng.step()
     world = World(sc, "hotspots", Endpoints())
     world.q = eng.q.copy()
+    world.heading = eng.heading.copy()
     world.alive[:] = True
     world.ever_alive[:] = True
     keys = world.keys
     brains = [AgentBrain(sc, a) for a in range(1, n + 1)]
-    for b in brains:
-        b.tick = -1
-    lim = sc.limits
+    lim, clock = sc.limits, sc.clock
     conditions = LinkConditions(n, sc.channel.loss, sc.channel.delay, sc.channel.jitter, sc.faults, sc.seed, None)
-    cost: collections.Counter[str] = collections.Counter()
+    cost: dict[str, float] = {}
+    pc = time.perf_counter
 
-    @contextmanager
-    def timed(name: str) -> Iterator[None]:
-        t = time.perf_counter()
-        yield
-        cost[name] += time.perf_counter() - t
+    def add(name: str, t: float) -> None:
+        cost[name] = cost.get(name, 0.0) + pc() - t
+
+    # "of which" parts, timed inside the real calls (the wrappers cost two perf_counter calls)
+    sensed_obstacles = world.sensed_obstacles
+
+    def timed_sensing(alive, bodies):
+        t = pc()
+        out = sensed_obstacles(alive, bodies)
+        add("world:   of which sensed_obstacles", t)
+        return out
+
+    world.sensed_obstacles = timed_sensing
+    licm_commands = agent_node.licm_commands
+
+    def timed_law(inputs, srm, params):
+        t = pc()
+        out = licm_commands(inputs, srm, params)
+        add("agent:   of which licm_commands", t)
+        return out
+
+    for b in brains:
+        inputs = b.inputs
+
+        def timed_inputs(inputs=inputs):
+            t = pc()
+            out = inputs()
+            add("agent:   of which inputs()", t)
+            return out
+
+        b.inputs = timed_inputs
 
     tmp = tempfile.TemporaryDirectory(prefix="licm-hotspots-")
     writer = RunWriter(Path(tmp.name) / "run", sc, mode="hotspots")
     links = LinkStats(n)
-    leader = world.form.leader
-    bodies = np.zeros(0, dtype=np.int64)
-    vectorised_sensing = next(iter(inspect.signature(world.sensed_obstacles).parameters)) == "alive"
+    rx_pubs = [_Capture() for _ in range(n)]
+    world.pub_rx = rx_pubs
+    world.pub_state = [_Loopback(b, world, wire) for b in brains]
+    answered = delivered_total = 0
+    agent_node.licm_commands = timed_law
     try:
-        for tick in range(ticks):
+        # tick 0: state(0) -> pose(0), the first broadcasts (untimed)
+        broadcasts = world._first_broadcasts(time.monotonic() + 5.0)
+        if len(broadcasts) != n:
+            raise RuntimeError(f"tick 0: {len(broadcasts)} of {n} first broadcasts")
+        history: dict[int, dict] = {}
+        for tick in range(warmup_ticks + ticks):
+            if tick == warmup_ticks:  # first calls (imports, caches, pydantic) are not the steady state
+                cost.clear()
+                answered = delivered_total = 0
+            # world: the radio
+            t = pc()
             alive = world.alive.copy()
-            waited = set(range(1, n + 1))
-            # world 1: state messages
-            with timed("world: sensed_obstacles (N agents)"):
-                if vectorised_sensing:  # sensed_obstacles(alive, bodies) -> {agent index: [[x, y], ...]}
-                    sensed = world.sensed_obstacles(alive, bodies)
-                    obs = [sensed.get(i, []) for i in range(n)]
-                else:  # sensed_obstacles(q_i, bodies) -> [[x, y], ...], one agent per call
-                    obs = [world.sensed_obstacles(world.q[i], bodies) for i in range(n)]
-            with timed("world: encode state (N msgpack)"):
-                states = [wire.encode_raw({"v": 1, "kind": "state", "id": i + 1, "k": tick,
-                                           "q": [float(world.q[i, 0]), float(world.q[i, 1])], "obs": obs[i]}) for i in range(n)]
-            # agents 1: state -> pose
-            poses_out = []
-            for i, b in enumerate(brains):
-                with timed("agent: decode state (pydantic)"):
-                    msg = wire.decode(states[i], wire.StateMsg, b.id)
-                with timed("agent: on_state"):
-                    reply = b.on_state(msg)
-                with timed("agent: encode pose"):
-                    poses_out.append(wire.encode_raw(reply))
-            # world 2: poses in (callback), channel
-            world.inbox.open("pose", tick, waited)
-            with timed("world: Inbox.offer pose (N, pydantic)"):
-                for i, p in enumerate(poses_out):
-                    world.inbox.offer(_Sample(keys.pose(i + 1), p))
-            poses = dict(world.inbox.round.got)
-            with timed("world: channel (conditions, transmit, due)"):
-                broadcasts = [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items())]
-                loss, delay = conditions.at(tick)
-                result = world.channel.transmit(tick, broadcasts, world.q, alive, lim.rho_com, loss, delay)
-                due = world.channel.due(tick)
-            with timed("world: encode rx (N msgpack)"):
-                sent_rx = {}
-                rxs = []
-                for i in range(n):
-                    items = due.get(i, [])
-                    sent_rx[i] = {(bb.sender, bb.seq): bb.tick for bb in items}
-                    rxs.append(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick,
-                                                "poses": [[bb.sender + 1, bb.tick, bb.seq, bb.q[0], bb.q[1]] for bb in items]}))
-            # agents 2: rx -> cmd
+            leader = world.leader(alive)
+            live = {i + 1 for i in np.flatnonzero(alive)}
+            broadcasts = [bb for bb in broadcasts if alive[bb.sender]]
+            uplink_gaps = world._sequence_gaps(broadcasts)
+            loss, delay = conditions.at(tick)
+            result = world.channel.transmit(tick, broadcasts, world.q, alive, lim.rho_com, loss, delay)
+            due = world.channel.due(tick)
+            add("world: relay (gaps, conditions, transmit, due)", t)
+            # world: rx(k) to every live agent
+            world.inbox.open("cmd", tick, live)
+            t = pc()
+            sent = world._send_ticks(tick, alive, np.flatnonzero(world.ever_alive & ~alive), due)
+            history[tick] = sent
+            history.pop(tick - 256, None)
+            add("world: _send_ticks (sensing, build+encode N rx)", t)
+            # agents: rx(k) -> cmd(k) carrying the broadcast for k + 1
             cmds_out = []
             for i, b in enumerate(brains):
-                with timed("agent: decode rx (pydantic)"):
-                    msg = wire.decode(rxs[i], wire.RxMsg, b.id)
-                with timed("agent: on_rx (table, inputs, licm_commands)"):
-                    reply = b.on_rx(msg)
-                with timed("agent: encode cmd"):
-                    cmds_out.append(wire.encode_raw(reply))
-            # the control law alone, on the same inputs (a second call: state is not kept)
-            for b in brains:
-                inputs = b.inputs()
-                with timed("agent:   of which licm_commands"):
-                    licm_commands(inputs, b.srm, b.params)
-                with timed("agent:   of which inputs()"):
-                    b.inputs()
-            # world 3: cmds in, apply, telemetry, integrate
-            world.inbox.open("cmd", tick, waited)
-            with timed("world: Inbox.offer cmd (N, pydantic)"):
-                for i, c in enumerate(cmds_out):
-                    world.inbox.offer(_Sample(keys.cmd(i + 1), c))
+                t = pc()
+                msg = wire.decode(rx_pubs[i].data, wire.RxMsg, b.id)
+                add("agent: decode rx (pydantic)", t)
+                t = pc()
+                reply = b.on_rx(msg)
+                add("agent: on_rx (table, inputs, licm_commands, next)", t)
+                t = pc()
+                cmds_out.append(wire.encode_raw(reply))
+                add("agent: encode cmd", t)
+            # world: the commands in (the subscriber callback), applied
+            t = pc()
+            for i, c in enumerate(cmds_out):
+                world.inbox.offer(_Sample(keys.cmd(i + 1), c))
+            add("world: Inbox.offer cmd (N, pydantic)", t)
+            t = pc()
             cmds = dict(world.inbox.round.got)
-            with timed("world: apply cmds, bookkeeping"):
-                delivered = np.zeros((n, n), dtype=np.uint8)
-                age = np.full((n, n), -1, dtype=np.int32)
-                triggered = np.zeros(n, dtype=bool)
-                for a, m in cmds.items():
-                    i = a - 1
-                    world.u_hold[i] = m.u
-                    world.srm_active[i] = m.srm
-                    triggered[i] = m.trig
-                    table = sent_rx.get(i, {})
-                    for sender1, seq in m.rx:
-                        st = table.get((sender1 - 1, seq))
-                        if st is not None:
-                            delivered[sender1 - 1, i] += 1
-                            age[sender1 - 1, i] = tick - st
-                u = np.where(alive[:, None], world.u_hold, 0.0)
-                world.heading = engine.update_heading(world.heading, u)
-            with timed("world: encode telemetry"):
-                tel_payload = world._telemetry(tick, leader, u, alive, triggered, result, delivered, age, [], 0.0, np.zeros(n, np.int64))
-            with timed("world: physics.step + stop_reached"):
-                world.q = physics.step(world.q, u, lim.dt, lim.v_max, alive)
-                engine.stop_reached(world.q, world.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance)
+            delivered, age, triggered = world._apply_commands(tick, cmds, alive, sent)
+            late_delivered, late_broadcasts = world._take_late_commands(history)
+            missing = sorted(live - set(cmds))
+            world.missed[[a - 1 for a in cmds]] = 0
+            for a in missing:
+                world.missed[a - 1] += 1
+                if world.missed[a - 1] > clock.hold_limit:
+                    world.u_hold[a - 1] = 0.0
+            u = np.where(alive[:, None], world.u_hold, 0.0)
+            world.heading = engine.update_heading(world.heading, u)
+            pending = (tick, leader, world.q, u, world.heading, alive, world.srm_active.copy(), triggered, result, delivered, age,
+                       missing, 0.0, uplink_gaps, late_delivered, late_broadcasts)
+            broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
+            add("world: apply commands, late, hold, next broadcasts", t)
+            t = pc()
+            tel_payload = world._telemetry(*pending)
+            add("world: telemetry build+encode", t)
             # supervisor
-            with timed("supervisor: decode_telemetry"):
-                tel = decode_telemetry(tel_payload, n)
-            with timed("supervisor: RunWriter.record (CSV, contacts)"):
-                writer.record(tel.record)
-            with timed("supervisor: LinkStats.add"):
-                links.add(tel)
+            t = pc()
+            tel = decode_telemetry(tel_payload, n)
+            add("supervisor: decode_telemetry", t)
+            t = pc()
+            writer.record(tel.record)
+            add("supervisor: RunWriter.record (CSV, contacts)", t)
+            t = pc()
+            links.add(tel)
+            add("supervisor: LinkStats.add", t)
+            # world: integrate
+            t = pc()
+            world.q = physics.step(world.q, u, lim.dt, lim.v_max, alive)
+            engine.stop_reached(world.q, world.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance)
+            add("world: physics.step + stop_reached", t)
+            answered += len(cmds)
+            delivered_total += int(delivered.sum())
+            if missing or len(broadcasts) != n:
+                raise RuntimeError(f"tick {tick}: agents {missing} did not answer")
+        rejects = dict(world.inbox.rejects) | {f"agent {b.id}": sum(b.rejects.values()) for b in brains if b.rejects}
+        if rejects:
+            raise RuntimeError(f"rejected messages: {rejects}")
     finally:
+        agent_node.licm_commands = licm_commands
         try:
             writer.close(True, "hotspots")
-        except Exception:  # noqa: BLE001 - the figures above matter, not this file
+        except Exception:  # noqa: BLE001, S110 - the figures above matter, not this file
             pass
         tmp.cleanup()
     rows = []
@@ -187,12 +235,22 @@ def measure(n: int, ticks: int = 300, warm: int = 150) -> dict:
         who = name.split(":")[0]
         rows.append({"part": name, "process": who, "us_per_tick": round(per_tick_us, 1),
                      "us_per_tick_per_agent": round(per_tick_us / n, 1) if who == "agent" else None})
-    totals = collections.Counter()
+    order = [r["part"] for r in rows if "of which" not in r["part"]]
+    # each "of which" row right under the part it belongs to
+    parent = {"world:   of which sensed_obstacles": "world: _send_ticks (sensing, build+encode N rx)",
+              "agent:   of which inputs()": "agent: on_rx (table, inputs, licm_commands, next)",
+              "agent:   of which licm_commands": "agent: on_rx (table, inputs, licm_commands, next)"}
+    for child in ("agent:   of which inputs()", "agent:   of which licm_commands", "world:   of which sensed_obstacles"):
+        if child in cost:
+            order.insert(order.index(parent[child]) + 1, child)
+    rows.sort(key=lambda r: order.index(r["part"]))
+    totals: collections.Counter[str] = collections.Counter()
     for r in rows:
-        if not r["part"].startswith("agent:   of which"):
+        if "of which" not in r["part"]:
             totals[r["process"]] += r["us_per_tick"]
     return {"n": n, "ticks": ticks, "parts": rows, "totals_us_per_tick": {k: round(v, 1) for k, v in totals.items()},
-            "agent_us_per_tick_each": round(totals["agent"] / n, 1)}
+            "agent_us_per_tick_each": round(totals["agent"] / n, 1),
+            "deliveries_per_agent_per_tick": round(delivered_total / ticks / n, 2), "cmds": answered}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         results = [measure(n, args.ticks) for n in args.agents]
     except Exception as exc:  # noqa: BLE001 - internal APIs moved: say so in one line
         print(f"hotspots: the tick's internals changed ({type(exc).__name__}: {exc}); this diagnostic follows the "
-              "two-round tick (state -> pose, rx -> cmd) of commit 3894fb0 and needs updating", file=sys.stderr)
+              "one-round tick (rx -> cmd carrying the next broadcast) of commit 80cd99f and needs updating", file=sys.stderr)
         return 2
     from rich.table import Table
 
@@ -219,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         for row in r["parts"]:
             t.add_row(row["part"], f"{row['us_per_tick']:.1f}", "" if row["us_per_tick_per_agent"] is None else f"{row['us_per_tick_per_agent']:.1f}")
         t.caption = "totals (us/tick): " + ", ".join(f"{k} {v:.0f}" for k, v in r["totals_us_per_tick"].items()) + \
-            f"; each agent {r['agent_us_per_tick_each']:.0f}"
+            f"; each agent {r['agent_us_per_tick_each']:.0f}; deliveries per agent per tick {r['deliveries_per_agent_per_tick']:.2f}"
         c.print(t)
     if args.out:
         args.out.write_text(json.dumps(results, indent=2) + "\n")
