@@ -216,13 +216,15 @@ class Supervisor:
         links = LinkStats(n)
         session = None
         reason, status = "interrupted", {}
-        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        # Ctrl-C, kill, and a closed terminal all end the run the same way: children stopped, results written
+        stopping_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+        previous = {s: signal.getsignal(s) for s in stopping_signals}
 
         def interrupt(signum: int, frame: Any) -> None:
             raise Interrupted(signal.Signals(signum).name)
 
-        signal.signal(signal.SIGINT, interrupt)
-        signal.signal(signal.SIGTERM, interrupt)
+        for s in stopping_signals:
+            signal.signal(s, interrupt)
         t_up = time.monotonic()
         try:
             session, child_ep = self._open_network()
@@ -250,8 +252,8 @@ class Supervisor:
             self.echo(f"licm-swarm: error: zenoh: {exc}")
         finally:
             # no orphans: whatever happened, every child is stopped before we write the results
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second signal must not lose the results
+            for s in stopping_signals:
+                signal.signal(s, signal.SIG_IGN)  # a second signal must not lose the results
             self.faults.resume_all()
             stop_children(self.children, session, self.keys)
             if session is not None:
