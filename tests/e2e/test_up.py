@@ -77,22 +77,23 @@ def test_range_limited_delivery_is_real(start, tmp_path):
     assert (in_range[:-1] == near[:-1]).all()
 
 
-def test_ctrl_c_stops_everything_and_leaves_a_partial_run(start, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=["ctrl-c", "hangup"])
+def test_ctrl_c_stops_everything_and_leaves_a_partial_run(start, tmp_path, sig):
     out = tmp_path / "interrupted"
     proc = start(["up", "--shape", "hexagon", "--clock", "realtime", "--rate", "20", "--out", str(out), "--quiet", "--no-plots"])
     procs = wait_for(lambda: read_json(out / "processes.json"), timeout=30)
     assert procs
     pids = [procs["world"], *procs["agents"].values()]
     assert wait_for(lambda: sum(1 for _ in open(out / "trajectory.csv")) > 6 * 10, timeout=30), "the run never started"
-    proc.popen.send_signal(signal.SIGINT)
+    proc.popen.send_signal(sig)
     t0 = time.monotonic()
     gone = wait_for(lambda: not any(pid_alive(p) for p in pids), timeout=3.0)
     elapsed = time.monotonic() - t0
-    assert gone, f"children still alive {elapsed:.1f} s after SIGINT"
+    assert gone, f"children still alive {elapsed:.1f} s after {sig.name}"
     code, _, _ = proc.wait(timeout=30)
     assert code != 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["complete"] is False and m["reason"].startswith("interrupted")
+    assert m["complete"] is False and m["reason"] == f"interrupted ({sig.name})"
     assert 10 <= m["ticks"] < 486
     q = trajectory(out)
     assert q.shape[1] == 6 and len(q) >= 10
