@@ -328,6 +328,18 @@ class World:
                     age[sender1 - 1, i] = tick - sent_tick
         return delivered, age, triggered
 
+    def _hold_missing(self, cmds: dict, live: set[int]) -> list[int]:
+        """Live agents without a command this tick keep their last one (zero-order hold) for up to
+        ``clock.hold_limit`` ticks, then stop - a watchdog: a silent agent must not drift.
+        Returns the ids that were missing."""
+        missing = sorted(live - set(cmds))
+        self.missed[[a - 1 for a in cmds]] = 0
+        for a in missing:
+            self.missed[a - 1] += 1
+            if self.missed[a - 1] > self.scenario.clock.hold_limit:
+                self.u_hold[a - 1] = 0.0
+        return missing
+
     def _take_late_commands(self, history: dict[int, dict]) -> tuple[np.ndarray, np.ndarray]:
         """Commands that arrived after their tick are not applied, but what they confirm was
         delivered (late, not lost) and the broadcast they carried reached the relay (late)."""
@@ -397,12 +409,7 @@ class World:
             t3 = time.monotonic()
             delivered, age, triggered = self._apply_commands(tick, cmds, alive, sent)
             late_delivered, late_broadcasts = self._take_late_commands(history)
-            missing = sorted(live - set(cmds))
-            self.missed[[a - 1 for a in cmds]] = 0
-            for a in missing:
-                self.missed[a - 1] += 1
-                if self.missed[a - 1] > clock.hold_limit:
-                    self.u_hold[a - 1] = 0.0  # watchdog: a silent agent stops instead of drifting
+            missing = self._hold_missing(cmds, live)
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
             self.heading = engine.update_heading(self.heading, u)

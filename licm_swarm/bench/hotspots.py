@@ -91,7 +91,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     world.ever_alive[:] = True
     keys = world.keys
     brains = [AgentBrain(sc, a) for a in range(1, n + 1)]
-    lim, clock = sc.limits, sc.clock
+    lim = sc.limits
     conditions = LinkConditions(n, sc.channel.loss, sc.channel.delay, sc.channel.jitter, sc.faults, sc.seed, None)
     cost: dict[str, float] = {}
     pc = time.perf_counter
@@ -185,12 +185,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             cmds = dict(world.inbox.round.got)
             delivered, age, triggered = world._apply_commands(tick, cmds, alive, sent)
             late_delivered, late_broadcasts = world._take_late_commands(history)
-            missing = sorted(live - set(cmds))
-            world.missed[[a - 1 for a in cmds]] = 0
-            for a in missing:
-                world.missed[a - 1] += 1
-                if world.missed[a - 1] > clock.hold_limit:
-                    world.u_hold[a - 1] = 0.0
+            missing = world._hold_missing(cmds, live)
             u = np.where(alive[:, None], world.u_hold, 0.0)
             world.heading = engine.update_heading(world.heading, u)
             pending = (tick, leader, world.q, u, world.heading, alive, world.srm_active.copy(), triggered, result, delivered, age,
