@@ -291,6 +291,16 @@ class World:
             self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
         return gaps
 
+    def _relay(self, tick: int, broadcasts: list[Broadcast], alive: np.ndarray, conditions: LinkConditions
+               ) -> tuple[np.ndarray, TransmitResult, dict[int, list[Broadcast]]]:
+        """The radio: the tick-k broadcasts of live senders reach whoever is in range now, through
+        loss and delay.  Returns the senders' sequence gaps, the per-link result and what is due."""
+        broadcasts = [b for b in broadcasts if alive[b.sender]]
+        uplink_gaps = self._sequence_gaps(broadcasts)
+        loss, delay = conditions.at(tick)
+        result = self.channel.transmit(tick, broadcasts, self.q, alive, self.scenario.limits.rho_com, loss, delay)
+        return uplink_gaps, result, self.channel.due(tick)
+
     def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, dict[tuple[int, int], int]]:
         """One message per live agent: its pose, what it senses, what the radio delivered.
         Returns, per receiver, (sender, seq) -> sent tick of what it was given."""
@@ -389,12 +399,7 @@ class World:
                 reason = "leader lost: no live leader and failover is off" if self.ever_alive.any() else "no live agents"
                 break
             live = {i + 1 for i in np.flatnonzero(alive)}
-            # the radio: tick-k broadcasts reach whoever is in range now, through loss and delay
-            broadcasts = [b for b in broadcasts if alive[b.sender]]
-            uplink_gaps = self._sequence_gaps(broadcasts)
-            loss, delay = conditions.at(tick)
-            result = self.channel.transmit(tick, broadcasts, self.q, alive, lim.rho_com, loss, delay)
-            due = self.channel.due(tick)
+            uplink_gaps, result, due = self._relay(tick, broadcasts, alive, conditions)
             t1 = time.monotonic()
             self.inbox.open("cmd", tick, live)
             sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)

@@ -151,11 +151,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             alive = world.alive.copy()
             leader = world.leader(alive)
             live = {i + 1 for i in np.flatnonzero(alive)}
-            broadcasts = [bb for bb in broadcasts if alive[bb.sender]]
-            uplink_gaps = world._sequence_gaps(broadcasts)
-            loss, delay = conditions.at(tick)
-            result = world.channel.transmit(tick, broadcasts, world.q, alive, lim.rho_com, loss, delay)
-            due = world.channel.due(tick)
+            uplink_gaps, result, due = world._relay(tick, broadcasts, alive, conditions)
             add("world: relay (gaps, conditions, transmit, due)", t)
             # world: rx(k) to every live agent
             world.inbox.open("cmd", tick, live)
