@@ -339,10 +339,10 @@ def _row_sums(rows_x: list[float], rows_y: list[float]) -> tuple[float, float]:
     return sx, sy
 
 
-def _repulsion_one(qx: float, qy: float, sources: FloatArray, action_range: float, k_r: float) -> tuple[float, float]:
+def _repulsion_one(qx: float, qy: float, sources: list, action_range: float, k_r: float) -> tuple[float, float]:
     """:func:`repulsion` for one agent, operation for operation (inactive rows add +-0.0 too)."""
     xs, ys = [], []
-    for sx, sy in sources.tolist():
+    for sx, sy in sources:
         ax, ay = qx - sx, qy - sy
         rho = math.sqrt(ax * ax + ay * ay)
         if rho <= action_range and rho > 0.0:
@@ -370,37 +370,81 @@ def _norm(x: float, y: float) -> float:
     return math.sqrt(x * x + y * y)
 
 
-def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) -> ControlOutputs:
-    """:func:`licm_commands` for a batch of one, in plain floats.
+@dataclass(frozen=True)
+class SrmOne:
+    """:class:`SrmState` of one agent in plain Python numbers (the agent process's own state)."""
 
-    At B = 1 numpy's per-call overhead is ten times the arithmetic, and an agent process decides
-    for one agent per tick.  Every operation below is the batch path's, in the same order, on IEEE
-    doubles (+, -, *, / and sqrt are correctly rounded in both), so the results are bit-identical
-    to the batch path's row - a unit test checks this on random inputs.
+    stuck: int = 0
+    hold: int = 0
+    direction: tuple[float, float] = (0.0, 0.0)
+    anchor: tuple[float, float] = (0.0, 0.0)
+    age: int = -1  # -1: anchor not set yet
+    repelled: bool = False
+
+    @classmethod
+    def of(cls, state: SrmState, i: int = 0) -> SrmOne:
+        dx, dy = state.direction[i].tolist()
+        ax, ay = state.anchor[i].tolist()
+        return cls(int(state.stuck[i]), int(state.hold[i]), (dx, dy), (ax, ay), int(state.age[i]), bool(state.repelled[i]))
+
+    def batch(self) -> SrmState:
+        """As a batch of one."""
+        return SrmState(np.array([self.stuck], dtype=np.int64), np.array([self.hold], dtype=np.int64), np.array([self.direction]),
+                        np.array([self.anchor]), np.array([self.age], dtype=np.int64), np.array([self.repelled]))
+
+
+@dataclass(frozen=True)
+class OneCommand:
+    """The outputs of :func:`licm_commands` for one agent, in plain Python numbers."""
+
+    u: tuple[float, float]
+    srm: SrmOne
+    triggered: bool
+    srm_active: bool
+    goal: tuple[float, float]
+    repulsive: tuple[float, float]
+
+
+def one_agent_command(
+    q: tuple[float, float],
+    is_leader: bool,
+    target: tuple[float, float],
+    nbr: list,
+    obstacles: list,
+    agents: list,
+    state: SrmOne,
+    p: LawParams,
+) -> OneCommand:
+    """:func:`licm_commands` for one agent, in plain floats: what an agent process computes.
+
+    ``nbr`` holds ``(x_j, y_j, dx_j - dx_i, dy_j - dy_i)`` per consensus neighbour, ``obstacles``
+    and ``agents`` hold ``(x, y)`` rows, each in the batch path's row order.  At one agent numpy's
+    per-call overhead is ten times the arithmetic.  Every operation below is the batch path's, in
+    the same order, on IEEE doubles (+, -, *, / and sqrt are correctly rounded in both), so the
+    results are bit-identical to the batch path's row - a unit test checks this on random inputs.
     """
-    qx, qy = (float(v) for v in inputs.q[0])
+    qx, qy = q
     # consensus, eq. (12)
     xs, ys = [], []
-    for (ox, oy), (dx, dy) in zip(inputs.nbr_q.tolist(), inputs.nbr_offset_diff.tolist()):
+    for ox, oy, dx, dy in nbr:
         xs.append((ox - qx) - dx)
         ys.append((oy - qy) - dy)
     cx, cy = _row_sums(xs, ys)
     # repulsion, eq. (7) and (14): obstacles, then other agents
-    fox, foy = _repulsion_one(qx, qy, inputs.obs_q, p.rho_m, p.k_r)
-    fax, fay = _repulsion_one(qx, qy, inputs.agent_q, p.rho_a, p.k_r)
+    fox, foy = _repulsion_one(qx, qy, obstacles, p.rho_m, p.k_r)
+    fax, fay = _repulsion_one(qx, qy, agents, p.rho_a, p.k_r)
     fx, fy = fox + fax, foy + fay
-    if bool(inputs.is_leader[0]):
-        tx, ty = (float(v) for v in inputs.target)
+    if is_leader:
+        tx, ty = target
         gx, gy = p.gamma * (tx - qx) + p.kappa * cx, p.gamma * (ty - qy) + p.kappa * cy
     else:
         gx, gy = p.epsilon * cx, p.epsilon * cy
     rx, ry = p.mu * fx, p.mu * fy
     # stress response, eq. (9)
-    stuck, hold, age = int(state.stuck[0]), int(state.hold[0]), int(state.age[0])
-    (dirx, diry), (anx, any_) = state.direction[0].tolist(), state.anchor[0].tolist()
-    repelled = bool(state.repelled[0])
     triggered = False
     if p.srm_enabled:
+        stuck, hold, age, repelled = state.stuck, state.hold, state.age, state.repelled
+        (dirx, diry), (anx, any_) = state.direction, state.anchor
         goal_norm = _norm(gx, gy)
         lmp = _norm(rx, ry) > 0.0 and goal_norm > p.srm_min_goal_force and _norm(gx + rx, gy + ry) < p.srm_force_ratio * goal_norm
         stuck = stuck + 1 if lmp else 0
@@ -420,14 +464,20 @@ def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) ->
             dirx, diry = -gy / denom, gx / denom
             hold, stuck = p.srm_hold, 0
         gamx, gamy = (p.srm_magnitude * dirx, p.srm_magnitude * diry) if hold > 0 else (0.0, 0.0)
-        new_state = SrmState(
-            np.array([stuck], dtype=np.int64), np.array([hold], dtype=np.int64), np.array([[dirx, diry]]),
-            np.array([[anx, any_]]), np.array([age], dtype=np.int64), np.array([repelled]),
-        )
+        state = SrmOne(stuck, hold, (dirx, diry), (anx, any_), age, repelled)
     else:
         gamx = gamy = 0.0
-        new_state = state
-    u = np.array([saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)])
-    return ControlOutputs(
-        u, new_state, np.array([triggered]), np.array([int(new_state.hold[0]) > 0]), np.array([[gx, gy]]), np.array([[rx, ry]])
-    )
+    u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
+    return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry))
+
+
+def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) -> ControlOutputs:
+    """:func:`licm_commands` for a batch of one, through :func:`one_agent_command`."""
+    nbr = [(ox, oy, dx, dy) for (ox, oy), (dx, dy) in zip(inputs.nbr_q.tolist(), inputs.nbr_offset_diff.tolist())]
+    tx, ty = inputs.target.tolist()
+    q = inputs.q[0].tolist()
+    one = one_agent_command((q[0], q[1]), bool(inputs.is_leader[0]), (tx, ty), nbr, inputs.obs_q.tolist(), inputs.agent_q.tolist(),
+                            SrmOne.of(state), p)
+    new_state = one.srm.batch() if p.srm_enabled else state
+    return ControlOutputs(np.array([one.u]), new_state, np.array([one.triggered]), np.array([one.srm_active]),
+                          np.array([one.goal]), np.array([one.repulsive]))

@@ -21,17 +21,28 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import NamedTuple
 
-import numpy as np
 import zenoh
 
 from licm_swarm import wire
-from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
+from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
+
+
+class AgentInputs(NamedTuple):
+    """The arguments of :func:`one_agent_command` before the SRM state and the gains."""
+
+    q: tuple[float, float]
+    is_leader: bool
+    target: tuple[float, float]
+    nbr: list[tuple[float, float, float, float]]  # (x_j, y_j, dx_j - dx_i, dy_j - dy_i)
+    obstacles: list[tuple[float, float]]
+    agents: list[tuple[float, float]]
 
 
 class AgentBrain:
@@ -46,16 +57,19 @@ class AgentBrain:
         self.form = form
         self.params = LawParams.from_scenario(scenario)
         self.stale_after = scenario.channel.stale_after
-        self.neighbours = form.neighbours[self.i]
+        self.neighbours = [int(j) for j in form.neighbours[self.i]]
+        # d_j - d_i per consensus neighbour, as the batch path computes it
+        self.offset_diff = {j: tuple((form.offsets[j] - form.offsets[self.i]).tolist()) for j in self.neighbours}
+        self.target = tuple(form.target.tolist())
         self.failover = scenario.agents.failover
         self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
         self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
-        self.srm = SrmState.initial(1)
+        self.srm = SrmOne()
         self.tick = -1
         self.answered = -1  # last tick this agent sent a command for
         self.dt = scenario.limits.dt
-        self.q = np.zeros((1, 2))
-        self.obs = np.zeros((0, 2))
+        self.q: tuple[float, float] = (0.0, 0.0)
+        self.obs: list[tuple[float, float]] = []
         self.seq = 0
         self.rejects: Counter[str] = Counter()
 
@@ -80,19 +94,19 @@ class AgentBrain:
             self.rejects["old_tick"] += 1
             return None
         self.tick = msg.k
-        self.q = np.array([msg.q], dtype=float)
+        self.q = msg.q
         self.seq += 1
         return {"v": 1, "kind": "pose", "id": self.id, "k": msg.k, "seq": self.seq, "q": list(msg.q), "t": time.time()}
 
-    def on_rx(self, msg: wire.RxMsg) -> dict | None:
+    def on_rx(self, msg: wire.RxMsg | wire.RxView) -> dict | None:
         """One tick: own pose, sensed obstacles and deliveries in; the command out, carrying the
         pose broadcast for the next tick (the pose this command leads to)."""
         if msg.k <= self.answered:
             self.rejects["old_tick"] += 1
             return None
         self.tick = self.answered = msg.k
-        self.q = np.array([msg.q], dtype=float)
-        self.obs = np.array(msg.obs, dtype=float).reshape(-1, 2)
+        self.q, self.obs = msg.q, msg.obs
+        table = self.table
         used = []
         for sender, k, seq, x, y in msg.poses:
             j = sender - 1
@@ -100,36 +114,24 @@ class AgentBrain:
                 self.rejects["bad_delivery"] += 1
                 continue
             used.append([sender, seq])
-            if j not in self.table or self.table[j][0] <= k:
-                self.table[j] = (k, seq, (x, y))
-        out = licm_commands(self.inputs(), self.srm, self.params)
+            if j not in table or table[j][0] <= k:
+                table[j] = (k, seq, (x, y))
+        out = one_agent_command(*self.inputs(), self.srm, self.params)
         self.srm = out.srm
-        u = out.u[0]
-        ux, uy = float(u[0]), float(u[1])
+        ux, uy = out.u
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
         return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [ux, uy],
-                "srm": bool(out.srm_active[0]), "trig": bool(out.triggered[0]), "rx": used, "rej": int(sum(self.rejects.values())),
+                "srm": out.srm_active, "trig": out.triggered, "rx": used, "rej": int(sum(self.rejects.values())),
                 "next": [self.seq, after[0], after[1], time.time()]}
 
-    def inputs(self) -> ControlInputs:
-        """What this agent knows now, as a batch of one (rows ordered by sender id)."""
-        fresh = {j: v for j, v in self.table.items() if self.tick - v[0] <= self.stale_after}
-        nbr = [j for j in self.neighbours if j in fresh]
-        others = sorted(fresh)
-        nbr_idx = np.array(nbr, dtype=np.int64)
-        return ControlInputs(
-            q=self.q,
-            is_leader=np.array([self.leader() == self.i]),
-            target=self.form.target,
-            nbr_owner=np.zeros(len(nbr), dtype=np.int64),
-            nbr_q=np.array([fresh[j][2] for j in nbr], dtype=float).reshape(-1, 2),
-            nbr_offset_diff=self.form.offsets[nbr_idx] - self.form.offsets[self.i],
-            agent_owner=np.zeros(len(others), dtype=np.int64),
-            agent_q=np.array([fresh[j][2] for j in others], dtype=float).reshape(-1, 2),
-            obs_owner=np.zeros(len(self.obs), dtype=np.int64),
-            obs_q=self.obs,
-        )
+    def inputs(self) -> AgentInputs:
+        """What this agent knows now; rows ordered by sender id, as the batch path orders them."""
+        oldest = self.tick - self.stale_after
+        fresh = {j: v[2] for j, v in self.table.items() if v[0] >= oldest}
+        nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours if j in fresh]
+        others = [fresh[j] for j in sorted(fresh)]
+        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, list(self.obs), others)
 
 
 class AgentNode:
@@ -154,7 +156,7 @@ class AgentNode:
                 if reply is not None:
                     self.pub_pose.put(wire.encode_raw(reply))
             elif key == self.rx_key:
-                reply = brain.on_rx(wire.decode(sample.payload.to_bytes(), wire.RxMsg, brain.id))
+                reply = brain.on_rx(wire.decode_rx(sample.payload.to_bytes(), brain.id))
                 if reply is not None:
                     self.pub_cmd.put(wire.encode_raw(reply))
             else:

@@ -4,12 +4,17 @@ All keys live under ``licm/<run_id>/``; payloads are msgpack maps with a schema 
 Every payload received is checked by :func:`decode` before use: size, msgpack, schema (pydantic,
 strict integers, finite floats, bounded lists) and, where the key names an agent, that the
 message claims the same agent.  Anything else raises :class:`Reject`, which nodes count and drop.
+
+The two messages of every tick, ``rx`` and ``cmd``, have hand-written decoders as well
+(:func:`decode_rx`, :func:`decode_cmd`): the pydantic models stay the schema of record, and the
+fast decoders accept exactly what they accept, with the same values (a property test holds them
+to it), at a third of the cost - they run once per agent per tick.
 """
 
 from __future__ import annotations
 
 import re
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
@@ -234,3 +239,142 @@ def decode(payload: bytes, expected: type[_Msg], agent_from_key: int | None = No
     if agent_from_key is not None and getattr(msg, "id", None) != agent_from_key:
         raise Reject("id_mismatch", f"key says {agent_from_key}, message says {getattr(msg, 'id', None)}")
     return msg
+
+
+# ------------------------------------------------------------------------------------------------
+# hand-written decoders of the per-tick messages (equal to the pydantic models above)
+
+
+class RxView(NamedTuple):
+    """A decoded :class:`RxMsg` (same fields, same values)."""
+
+    v: int
+    kind: str
+    id: int
+    k: int
+    q: tuple[float, float]
+    obs: list[tuple[float, float]]
+    poses: list[tuple[int, int, int, float, float]]
+
+
+class CmdView(NamedTuple):
+    """A decoded :class:`CmdMsg` (same fields, same values)."""
+
+    v: int
+    kind: str
+    id: int
+    k: int
+    u: tuple[float, float]
+    srm: bool
+    trig: bool
+    rx: list[tuple[int, int]]
+    rej: int
+    next: tuple[int, float, float, float] | None
+
+
+class _Bad(Exception):
+    pass
+
+
+_TICK_MAX = 1 << 62
+_RX_FIELDS = frozenset(RxMsg.model_fields)
+_CMD_FIELDS = frozenset(CmdMsg.model_fields)
+_MAX_OBS = 10_000
+
+
+def _finite(x: Any) -> float:
+    """A strict finite float: a float or an int (not a bool), as a float."""
+    t = type(x)
+    if t is float:
+        if x - x == 0.0:  # inf - inf and nan - nan are nan
+            return x
+        raise _Bad
+    if t is int:
+        return float(x)
+    raise _Bad
+
+
+def _int(x: Any, lo: int, hi: int) -> int:
+    if type(x) is int and lo <= x <= hi:
+        return x
+    raise _Bad
+
+
+def _vec2(x: Any) -> tuple[float, float]:
+    if type(x) is list and len(x) == 2:
+        return _finite(x[0]), _finite(x[1])
+    raise _Bad
+
+
+def _list(x: Any, max_length: int) -> list:
+    if type(x) is list and len(x) <= max_length:
+        return x
+    raise _Bad
+
+
+def _head(data: Any, fields: frozenset[str], kind: str) -> None:
+    """The checks every message shares: a map of known fields, schema version 1, its kind."""
+    if type(data) is not dict:
+        raise Reject("schema", "not a map")
+    for key in data:
+        if key not in fields:
+            raise _Bad
+    v = data.get("v", SCHEMA_VERSION)
+    if not (type(v) in (int, float, bool) and v == SCHEMA_VERSION):  # pydantic's Literal[1] is lax here
+        raise _Bad
+    if data.get("kind", kind) != kind:
+        raise _Bad
+
+
+def _own(msg_id: int, agent_from_key: int | None) -> None:
+    if agent_from_key is not None and msg_id != agent_from_key:
+        raise Reject("id_mismatch", f"key says {agent_from_key}, message says {msg_id}")
+
+
+def decode_rx(payload: bytes, agent_from_key: int | None = None) -> RxView:
+    """``decode(payload, RxMsg, agent_from_key)``, by hand: the same accepts, rejects and values."""
+    data = unpack(payload)
+    try:
+        _head(data, _RX_FIELDS, "rx")
+        msg_id = _int(data["id"], 1, MAX_AGENTS)
+        k = _int(data["k"], 0, _TICK_MAX)
+        q = _vec2(data["q"])
+        obs = [_vec2(o) for o in _list(data.get("obs", []), _MAX_OBS)]
+        poses = []
+        for row in _list(data.get("poses", []), MAX_AGENTS):
+            if type(row) is not list or len(row) != 5:
+                raise _Bad
+            poses.append((_int(row[0], 1, MAX_AGENTS), _int(row[1], 0, _TICK_MAX), _int(row[2], 0, _TICK_MAX),
+                          _finite(row[3]), _finite(row[4])))
+    except (_Bad, KeyError):
+        raise Reject("schema", "rx") from None
+    _own(msg_id, agent_from_key)
+    return RxView(SCHEMA_VERSION, "rx", msg_id, k, q, obs, poses)
+
+
+def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
+    """``decode(payload, CmdMsg, agent_from_key)``, by hand: the same accepts, rejects and values."""
+    data = unpack(payload)
+    try:
+        _head(data, _CMD_FIELDS, "cmd")
+        msg_id = _int(data["id"], 1, MAX_AGENTS)
+        k = _int(data["k"], 0, _TICK_MAX)
+        u = _vec2(data["u"])
+        srm, trig = data.get("srm", False), data.get("trig", False)
+        if type(srm) is not bool or type(trig) is not bool:
+            raise _Bad
+        rx = []
+        for row in _list(data.get("rx", []), MAX_AGENTS):
+            if type(row) is not list or len(row) != 2:
+                raise _Bad
+            rx.append((_int(row[0], 1, MAX_AGENTS), _int(row[1], 0, _TICK_MAX)))
+        rej = _int(data.get("rej", 0), 0, _TICK_MAX)
+        nxt = data.get("next")
+        if nxt is not None:
+            if type(nxt) is not list or len(nxt) != 4:
+                raise _Bad
+            nxt = (_int(nxt[0], 0, _TICK_MAX), _finite(nxt[1]), _finite(nxt[2]), _finite(nxt[3]))
+    except (_Bad, KeyError):
+        raise Reject("schema", "cmd") from None
+    _own(msg_id, agent_from_key)
+    return CmdView(SCHEMA_VERSION, "cmd", msg_id, k, u, srm, trig, rx, rej, nxt)

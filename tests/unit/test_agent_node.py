@@ -90,13 +90,12 @@ def test_agent_uses_the_pose_and_obstacles_of_the_rx(triangle):
     brain.on_state(state(brain, 0))
     brain.on_rx(rx(brain, 0, q=(1.0, 2.0), obs=[(0.0, 1.5), (4.0, 3.0)]))
     inp = brain.inputs()
-    np.testing.assert_array_equal(inp.q, [[1.0, 2.0]])
-    np.testing.assert_array_equal(inp.obs_q, [[0.0, 1.5], [4.0, 3.0]])
-    assert inp.obs_owner.tolist() == [0, 0]
+    assert inp.q == (1.0, 2.0)
+    assert inp.obstacles == [(0.0, 1.5), (4.0, 3.0)]
     brain.on_rx(rx(brain, 1, q=(1.5, 2.5)))  # nothing sensed any more
     inp = brain.inputs()
-    np.testing.assert_array_equal(inp.q, [[1.5, 2.5]])
-    assert inp.obs_q.shape == (0, 2) and len(inp.obs_owner) == 0
+    assert inp.q == (1.5, 2.5)
+    assert inp.obstacles == []
 
 
 def brain_situations(triangle):
@@ -154,7 +153,7 @@ def test_state_is_accepted_only_before_the_first_rx(triangle):
         assert brain.on_state(state(brain, k, q=(9.0, 9.0))) is None
     assert brain.rejects["old_tick"] == 5
     assert brain.answered == 0 and brain.seq == 2
-    np.testing.assert_array_equal(brain.q, [brain.form.initial[0]])  # the rejected states changed nothing
+    assert brain.q == tuple(brain.form.initial[0])  # the rejected states changed nothing
     # the same for a brain that never saw a state
     fresh = AgentBrain(triangle, 1)
     fresh.on_rx(rx(fresh, 3))
@@ -171,7 +170,7 @@ def test_rx_for_an_answered_tick_is_rejected(triangle):
         assert brain.on_rx(rx(brain, k, q=(9.0, 9.0))) is None
     assert brain.rejects["old_tick"] == 3
     assert brain.answered == brain.tick == 5 and brain.seq == 2
-    np.testing.assert_array_equal(brain.q, [brain.form.initial[0]])  # the rejected rx changed nothing
+    assert brain.q == tuple(brain.form.initial[0])  # the rejected rx changed nothing
     # a skipped tick is fine: it answers whatever is newer
     cmd = roundtrip(brain.on_rx(rx(brain, 7)), wire.CmdMsg, 1)
     assert (cmd.k, cmd.next[0]) == (7, 3)
@@ -234,9 +233,9 @@ def test_failover_to_the_highest_live_id(triangle):
 def test_failover_is_seen_in_the_inputs(triangle):
     brain = AgentBrain(triangle, 2)
     brain.on_state(state(brain, 0))
-    assert not brain.inputs().is_leader[0]
+    assert not brain.inputs().is_leader
     brain.on_membership(3, False)
-    assert brain.inputs().is_leader[0]
+    assert brain.inputs().is_leader
 
 
 def test_without_failover_the_configured_leader_stays(triangle):
@@ -245,7 +244,7 @@ def test_without_failover_the_configured_leader_stays(triangle):
     brain.on_membership(3, False)
     assert brain.leader() == 2
     brain.on_state(state(brain, 0))
-    assert not brain.inputs().is_leader[0]
+    assert not brain.inputs().is_leader
 
 
 def test_membership_of_itself_and_unknown_ids_is_ignored(triangle):
@@ -284,8 +283,8 @@ def test_a_dead_agent_leaves_the_table_at_once(triangle):
     brain.on_membership(2, False)
     assert set(brain.table) == {2}
     inp = brain.inputs()
-    np.testing.assert_array_equal(inp.nbr_q, [[-6.0, -2.6]])
-    np.testing.assert_array_equal(inp.agent_q, [[-6.0, -2.6]])
+    assert [r[:2] for r in inp.nbr] == [(-6.0, -2.6)]
+    assert inp.agents == [(-6.0, -2.6)]
 
 
 def test_stale_neighbours_are_not_used(triangle):
@@ -298,12 +297,12 @@ def test_stale_neighbours_are_not_used(triangle):
         brain.on_rx(rx(brain, k, poses=[(3, k, k + 1, -6.0, -2.6)]))
         inp = brain.inputs()
         if k <= stale_after:  # age k <= stale_after: still used
-            np.testing.assert_array_equal(inp.nbr_q, [[-2.5, -4.0], [-6.0, -2.6]])
+            assert [r[:2] for r in inp.nbr] == [(-2.5, -4.0), (-6.0, -2.6)]
         else:  # age stale_after + 1: dropped from consensus and collision avoidance
-            np.testing.assert_array_equal(inp.nbr_q, [[-6.0, -2.6]])
-            np.testing.assert_array_equal(inp.agent_q, [[-6.0, -2.6]])
-            np.testing.assert_array_equal(inp.nbr_offset_diff, [np.array([0.0, 0.0]) - np.array([-1.5, 1.5])])
-    assert inp.nbr_owner.tolist() == [0] and inp.agent_owner.tolist() == [0]
+            assert [r[:2] for r in inp.nbr] == [(-6.0, -2.6)]
+            assert inp.agents == [(-6.0, -2.6)]
+            assert [r[2:] for r in inp.nbr] == [tuple(np.array([0.0, 0.0]) - np.array([-1.5, 1.5]))]
+    assert len(inp.nbr) == 1 and len(inp.agents) == 1
 
 
 def test_an_older_delivery_does_not_overwrite_a_newer_one(triangle):
@@ -318,9 +317,9 @@ def test_the_stale_limit_is_the_scenario_s():
     brain.on_state(state(brain, 0))
     brain.on_rx(rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0)]))
     brain.on_rx(rx(brain, 1))
-    assert len(brain.inputs().nbr_q) == 1
+    assert len(brain.inputs().nbr) == 1
     brain.on_rx(rx(brain, 2))
-    assert len(brain.inputs().nbr_q) == 0
+    assert len(brain.inputs().nbr) == 0
 
 
 # ------------------------------------------------------------------------------------------
@@ -522,8 +521,8 @@ def test_world_rx_messages_carry_the_pose_and_sensed_obstacles():
         for m, _ in got:
             assert m.obs == expected_obs(s, m.q)
         # and the brain acts on what the last rx said
-        np.testing.assert_array_equal(run.brains[a - 1].obs.reshape(-1, 2), np.array(got[-1][0].obs).reshape(-1, 2))
-        np.testing.assert_array_equal(run.brains[a - 1].q, [got[-1][0].q])
+        assert run.brains[a - 1].inputs().obstacles == got[-1][0].obs
+        assert run.brains[a - 1].inputs().q == got[-1][0].q
 
 
 @pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
