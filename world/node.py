@@ -54,6 +54,27 @@ class _Round:
     got: dict[int, object] = field(default_factory=dict)
 
 
+@dataclass
+class _TickDone:
+    """A tick whose commands are in: what its telemetry needs, kept until it is built."""
+
+    tick: int
+    leader: int
+    q: np.ndarray  # poses at the tick
+    u: np.ndarray  # applied commands
+    alive: np.ndarray
+    srm_active: np.ndarray
+    triggered: np.ndarray
+    result: TransmitResult
+    cmds: dict
+    sent: dict  # receiver -> (sender, seq) -> sent tick
+    missing: list[int]
+    tick_s: float
+    uplink_gaps: np.ndarray
+    late_delivered: np.ndarray
+    late_broadcasts: np.ndarray
+
+
 class Inbox:
     """Thread-safe collection of the agents' answers for the round in progress.
 
@@ -81,12 +102,14 @@ class Inbox:
             self.rejects["bad_key"] += 1
             return
         agent, kind = parsed
-        expected_type = {"pose": wire.PoseMsg, "cmd": wire.CmdMsg}.get(kind)
-        if expected_type is None:
-            self.rejects["bad_key"] += 1
-            return
         try:
-            msg = wire.decode(sample.payload.to_bytes(), expected_type, agent_from_key=agent)
+            if kind == "cmd":  # every tick: the hand-written decoder, equal to the model
+                msg = wire.decode_cmd(sample.payload.to_bytes(), agent_from_key=agent)
+            elif kind == "pose":
+                msg = wire.decode(sample.payload.to_bytes(), wire.PoseMsg, agent_from_key=agent)
+            else:
+                self.rejects["bad_key"] += 1
+                return
         except wire.Reject as rej:
             self.rejects[rej.reason] += 1
             return
@@ -315,13 +338,10 @@ class World:
             self.pub_rx[i].put(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": q[i], "obs": sensed[i], "poses": poses}))
         return sent
 
-    def _apply_commands(self, tick: int, cmds: dict, alive: np.ndarray, sent: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Take the commands in (zero-order hold for the missing ones, see the caller) and count
-        the deliveries each receiver confirmed: (delivered, age) per link and who triggered SRM."""
-        n = self.form.n
-        delivered = np.zeros((n, n), dtype=np.uint8)
-        age = np.full((n, n), -1, dtype=np.int32)
-        triggered = np.zeros(n, dtype=bool)
+    def _take_commands(self, cmds: dict, alive: np.ndarray) -> np.ndarray:
+        """Take the commands in (zero-order hold for the missing ones, see :meth:`_hold_missing`);
+        returns who triggered SRM.  Only what the next tick needs: the rest waits for the telemetry."""
+        triggered = np.zeros(self.form.n, dtype=bool)
         for a, m in cmds.items():
             i = a - 1
             if not alive[i]:
@@ -330,13 +350,24 @@ class World:
             self.srm_active[i] = m.srm
             triggered[i] = m.trig
             self.agent_rejects[i] = m.rej
+        return triggered
+
+    def _confirmations(self, tick: int, cmds: dict, alive: np.ndarray, sent: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The deliveries each receiver's command confirmed: (delivered, age) per directed link."""
+        n = self.form.n
+        delivered = np.zeros((n, n), dtype=np.uint8)
+        age = np.full((n, n), -1, dtype=np.int32)
+        for a, m in cmds.items():
+            i = a - 1
+            if not alive[i]:
+                continue
             table = sent.get(i, {})
             for sender1, seq in m.rx:
                 sent_tick = table.get((sender1 - 1, seq))
                 if sent_tick is not None:
                     delivered[sender1 - 1, i] += 1
                     age[sender1 - 1, i] = tick - sent_tick
-        return delivered, age, triggered
+        return delivered, age
 
     def _hold_missing(self, cmds: dict, live: set[int]) -> list[int]:
         """Live agents without a command this tick keep their last one (zero-order hold) for up to
@@ -385,7 +416,7 @@ class World:
         t_start = next_tick = time.monotonic()
         tick, reason, overruns, late_cmds = 0, "", 0, 0
         missing: list[int] = []
-        pending: tuple | None = None  # arguments of the last tick's telemetry, sent during the next tick
+        pending: _TickDone | None = None  # the last tick, whose telemetry is built and sent during the next tick
         # where a tick's time goes: relay, send, wait for the commands, the rest
         phase_s = np.zeros(4)
         history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
@@ -407,19 +438,19 @@ class World:
             history.pop(tick - 256, None)
             # the previous tick's telemetry goes out while the agents compute this tick's commands
             if pending is not None:
-                self.pub_tel.put(self._telemetry(*pending))
+                self.pub_tel.put(self._telemetry_of(pending))
                 pending = None
             t2 = time.monotonic()
             cmds = self.inbox.wait(t0 + 0.95 * period if realtime else time.monotonic() + deadline_s)
             t3 = time.monotonic()
-            delivered, age, triggered = self._apply_commands(tick, cmds, alive, sent)
+            # from here to the next tick's rx messages the agents wait: only what that needs
+            triggered = self._take_commands(cmds, alive)
             late_delivered, late_broadcasts = self._take_late_commands(history)
             missing = self._hold_missing(cmds, live)
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
-            self.heading = engine.update_heading(self.heading, u)
-            pending = (tick, leader, self.q, u, self.heading, alive, self.srm_active.copy(), triggered, result, delivered, age,
-                       missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts)
+            pending = _TickDone(tick, leader, self.q, u, alive, self.srm_active.copy(), triggered, result, cmds, sent,
+                                missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts)
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
@@ -441,7 +472,7 @@ class World:
                 else:
                     overruns += 1
         if pending is not None:
-            self.pub_tel.put(self._telemetry(*pending))
+            self.pub_tel.put(self._telemetry_of(pending))
         # final pose row; commands of the last tick that are still on their way are accounted there
         if missing and reason != "interrupted":
             time.sleep(min(0.2, deadline_s))
@@ -463,6 +494,15 @@ class World:
         if reason != "interrupted":
             self.stop_requested.wait(10.0)
         return 0 if reason in ("arrived", "k_max") or reason.startswith("leader lost") else 1
+
+    def _telemetry_of(self, done: _TickDone) -> bytes:
+        """The telemetry of a finished tick: the deliveries its commands confirmed, the heading, the
+        payload.  Built while the agents compute the next tick (called once per tick, in order)."""
+        delivered, age = self._confirmations(done.tick, done.cmds, done.alive, done.sent)
+        self.heading = engine.update_heading(self.heading, done.u)
+        return self._telemetry(done.tick, done.leader, done.q, done.u, self.heading, done.alive, done.srm_active, done.triggered,
+                               done.result, delivered, age, done.missing, done.tick_s, done.uplink_gaps, done.late_delivered,
+                               done.late_broadcasts)
 
     def _telemetry(self, tick: int, leader: int, q: np.ndarray, u: np.ndarray, heading: np.ndarray, alive: np.ndarray,
                    srm_active: np.ndarray, triggered: np.ndarray, result: TransmitResult | None,

@@ -9,8 +9,8 @@ of commit 80cd99f (as in 4eea987): tick 0 is ``state(0)`` -> ``pose(0)`` (run on
 ``World._first_broadcasts``); every tick ``k`` then is the relay through the channel, ``rx(k)`` built
 and encoded per agent (``World._send_ticks``), the agent's decode + ``on_rx`` + encode of ``cmd(k)``
 (which carries its broadcast for ``k + 1``), the world's decode of the commands (``Inbox.offer``),
-``_apply_commands`` and ``_take_late_commands``, the telemetry (``World._telemetry``; the world
-publishes it during the next tick, the cost is the same), the supervisor's ``decode_telemetry``,
+``_take_commands`` and ``_take_late_commands``, the telemetry (``World._telemetry_of``; the world
+builds and publishes it during the next tick, the cost is the same), the supervisor's ``decode_telemetry``,
 ``RunWriter.record`` and ``LinkStats.add``, and the integration.  The first 50 ticks warm up
 untimed; the "of which" rows are timed inside the real calls by thin wrappers.  Left out is Zenoh itself
 (puts, the callback thread hop, the inbox's condition wake-ups), which the floor section measures.
@@ -77,7 +77,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     from licm_swarm.supervisor.results import RunWriter
     from licm_swarm.world import physics
     from licm_swarm.world.channel import Broadcast, LinkConditions
-    from licm_swarm.world.node import World
+    from licm_swarm.world.node import World, _TickDone
     from licm_swarm.zsession import Endpoints
 
     sc = resolve(shape="polygon", agents=n, overrides=["stop.formation_tolerance=1e-9"])
@@ -109,12 +109,12 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         return out
 
     world.sensed_obstacles = timed_sensing
-    licm_commands = agent_node.licm_commands
+    one_agent_command = agent_node.one_agent_command
 
-    def timed_law(inputs, srm, params):
+    def timed_law(*args):
         t = pc()
-        out = licm_commands(inputs, srm, params)
-        add("agent:   of which licm_commands", t)
+        out = one_agent_command(*args)
+        add("agent:   of which one_agent_command", t)
         return out
 
     for b in brains:
@@ -135,7 +135,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     world.pub_rx = rx_pubs
     world.pub_state = [_Loopback(b, world, wire) for b in brains]
     answered = delivered_total = 0
-    agent_node.licm_commands = timed_law
+    agent_node.one_agent_command = timed_law
     try:
         # tick 0: state(0) -> pose(0), the first broadcasts (untimed)
         broadcasts = world._first_broadcasts(time.monotonic() + 5.0)
@@ -164,11 +164,11 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             cmds_out = []
             for i, b in enumerate(brains):
                 t = pc()
-                msg = wire.decode(rx_pubs[i].data, wire.RxMsg, b.id)
-                add("agent: decode rx (pydantic)", t)
+                msg = wire.decode_rx(rx_pubs[i].data, b.id)
+                add("agent: decode rx", t)
                 t = pc()
                 reply = b.on_rx(msg)
-                add("agent: on_rx (table, inputs, licm_commands, next)", t)
+                add("agent: on_rx (table, inputs, one_agent_command, next)", t)
                 t = pc()
                 cmds_out.append(wire.encode_raw(reply))
                 add("agent: encode cmd", t)
@@ -176,21 +176,20 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             t = pc()
             for i, c in enumerate(cmds_out):
                 world.inbox.offer(_Sample(keys.cmd(i + 1), c))
-            add("world: Inbox.offer cmd (N, pydantic)", t)
+            add("world: Inbox.offer cmd (N, decode)", t)
             t = pc()
             cmds = dict(world.inbox.round.got)
-            delivered, age, triggered = world._apply_commands(tick, cmds, alive, sent)
+            triggered = world._take_commands(cmds, alive)
             late_delivered, late_broadcasts = world._take_late_commands(history)
             missing = world._hold_missing(cmds, live)
             u = np.where(alive[:, None], world.u_hold, 0.0)
-            world.heading = engine.update_heading(world.heading, u)
-            pending = (tick, leader, world.q, u, world.heading, alive, world.srm_active.copy(), triggered, result, delivered, age,
-                       missing, 0.0, uplink_gaps, late_delivered, late_broadcasts)
+            done = _TickDone(tick, leader, world.q, u, alive, world.srm_active.copy(), triggered, result, cmds, sent,
+                             missing, 0.0, uplink_gaps, late_delivered, late_broadcasts)
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
-            add("world: apply commands, late, hold, next broadcasts", t)
+            add("world: take commands, late, hold, next broadcasts", t)
             t = pc()
-            tel_payload = world._telemetry(*pending)
-            add("world: telemetry build+encode", t)
+            tel_payload = world._telemetry_of(done)
+            add("world: telemetry (confirmations, heading, encode)", t)
             # supervisor
             t = pc()
             tel = decode_telemetry(tel_payload, n)
@@ -214,7 +213,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         if rejects:
             raise RuntimeError(f"rejected messages: {rejects}")
     finally:
-        agent_node.licm_commands = licm_commands
+        agent_node.one_agent_command = one_agent_command
         try:
             writer.close(True, "hotspots")
         except Exception:  # noqa: BLE001, S110 - the figures above matter, not this file
@@ -229,9 +228,9 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     order = [r["part"] for r in rows if "of which" not in r["part"]]
     # each "of which" row right under the part it belongs to
     parent = {"world:   of which sensed_obstacles": "world: _send_ticks (sensing, build+encode N rx)",
-              "agent:   of which inputs()": "agent: on_rx (table, inputs, licm_commands, next)",
-              "agent:   of which licm_commands": "agent: on_rx (table, inputs, licm_commands, next)"}
-    for child in ("agent:   of which inputs()", "agent:   of which licm_commands", "world:   of which sensed_obstacles"):
+              "agent:   of which inputs()": "agent: on_rx (table, inputs, one_agent_command, next)",
+              "agent:   of which one_agent_command": "agent: on_rx (table, inputs, one_agent_command, next)"}
+    for child in ("agent:   of which inputs()", "agent:   of which one_agent_command", "world:   of which sensed_obstacles"):
         if child in cost:
             order.insert(order.index(parent[child]) + 1, child)
     rows.sort(key=lambda r: order.index(r["part"]))
