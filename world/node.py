@@ -417,8 +417,8 @@ class World:
         tick, reason, overruns, late_cmds = 0, "", 0, 0
         missing: list[int] = []
         pending: _TickDone | None = None  # the last tick, whose telemetry is built and sent during the next tick
-        # where a tick's time goes: relay, send, wait for the commands, the rest
-        phase_s = np.zeros(4)
+        # where a tick's time goes: relay, send the rx, telemetry, wait for the commands, the rest
+        phase_s = [0.0] * 5
         history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
         broadcasts = self._first_broadcasts(t_start + (0.9 * period if realtime else deadline_s))
         while True:
@@ -436,6 +436,7 @@ class World:
             sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
             history[tick] = sent
             history.pop(tick - 256, None)
+            t_sent = time.monotonic()
             # the previous tick's telemetry goes out while the agents compute this tick's commands
             if pending is not None:
                 self.pub_tel.put(self._telemetry_of(pending))
@@ -454,7 +455,6 @@ class World:
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
-            phase_s += np.diff([t0, t1, t2, t3, time.monotonic()])
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
@@ -462,6 +462,9 @@ class World:
                 reason = "arrived"
             elif tick >= sc.stop.k_max:
                 reason = "k_max"
+            t4 = time.monotonic()
+            for j, (a, b) in enumerate(((t0, t1), (t1, t_sent), (t_sent, t2), (t2, t3), (t3, t4))):
+                phase_s[j] += b - a
             if reason:
                 break
             if realtime:
@@ -487,7 +490,7 @@ class World:
             real_time_factor=(tick * period / wall) if (realtime and wall > 0) else None, overruns=overruns,
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=tick * lim.dt,
-            phase_ms=dict(zip(("relay", "send", "wait_cmd", "finish"), (phase_s / max(tick, 1) * 1e3).round(4).tolist())),
+            phase_ms={name: round(x / max(tick, 1) * 1e3, 4) for name, x in zip(("relay", "send", "telemetry", "wait_cmd", "finish"), phase_s)},
         )
         # stay until the supervisor has everything and says stop (bounded): our token going away
         # must not race the last telemetry on its way to the supervisor
