@@ -107,13 +107,13 @@ class AgentBrain:
         self.tick = self.answered = msg.k
         self.q, self.obs = msg.q, msg.obs
         table = self.table
-        used = []
-        for sender, k, seq, x, y in msg.poses:
+        refused = []
+        for row, (sender, k, seq, x, y) in enumerate(msg.poses):
             j = sender - 1
             if j == self.i or j >= self.form.n or k > self.tick:
                 self.rejects["bad_delivery"] += 1
+                refused.append(row)
                 continue
-            used.append([sender, seq])
             if j not in table or table[j][0] <= k:
                 table[j] = (k, seq, (x, y))
         out = one_agent_command(*self.inputs(), self.srm, self.params)
@@ -122,7 +122,7 @@ class AgentBrain:
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
         return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [ux, uy],
-                "srm": out.srm_active, "trig": out.triggered, "rx": used, "rej": int(sum(self.rejects.values())),
+                "srm": out.srm_active, "trig": out.triggered, "refused": refused, "rej": int(sum(self.rejects.values())),
                 "next": [self.seq, after[0], after[1], time.time()]}
 
     def inputs(self) -> AgentInputs:

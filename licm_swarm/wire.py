@@ -166,7 +166,9 @@ class CmdMsg(_Msg):
     u: Vec2
     srm: StrictBool = False  # SRM active
     trig: StrictBool = False  # SRM triggered at this tick
-    rx: list[tuple[AgentId, Count]] = Field(default_factory=list, max_length=MAX_AGENTS)  # (sender, seq) used
+    # rows of rx(k)'s poses this agent refused; the others it received (the command of tick k is the
+    # receipt of rx(k): the receiver's side of the loss accounting)
+    refused: list[Count] = Field(default_factory=list, max_length=MAX_AGENTS)
     rej: Count = 0  # messages this agent rejected so far
     # the pose broadcast for tick k + 1 as [seq, x, y, send time]: the agent's own pose after this
     # command, q[k] + dt sat(u[k]) - the world's integration, computed by the same function
@@ -267,7 +269,7 @@ class CmdView(NamedTuple):
     u: tuple[float, float]
     srm: bool
     trig: bool
-    rx: list[tuple[int, int]]
+    refused: list[int]
     rej: int
     next: tuple[int, float, float, float] | None
 
@@ -363,11 +365,7 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         srm, trig = data.get("srm", False), data.get("trig", False)
         if type(srm) is not bool or type(trig) is not bool:
             raise _Bad
-        rx = []
-        for row in _list(data.get("rx", []), MAX_AGENTS):
-            if type(row) is not list or len(row) != 2:
-                raise _Bad
-            rx.append((_int(row[0], 1, MAX_AGENTS), _int(row[1], 0, _TICK_MAX)))
+        refused = [_int(row, 0, _TICK_MAX) for row in _list(data.get("refused", []), MAX_AGENTS)]
         rej = _int(data.get("rej", 0), 0, _TICK_MAX)
         nxt = data.get("next")
         if nxt is not None:
@@ -377,4 +375,4 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
     except (_Bad, KeyError):
         raise Reject("schema", "cmd") from None
     _own(msg_id, agent_from_key)
-    return CmdView(SCHEMA_VERSION, "cmd", msg_id, k, u, srm, trig, rx, rej, nxt)
+    return CmdView(SCHEMA_VERSION, "cmd", msg_id, k, u, srm, trig, refused, rej, nxt)

@@ -9,6 +9,7 @@ order (sender, then receiver), so the same run draws the same losses.
 
 from __future__ import annotations
 
+import operator
 from collections import defaultdict
 from dataclasses import dataclass
 
@@ -50,6 +51,9 @@ def in_range_matrix(q: np.ndarray, alive: np.ndarray, rho_com: float) -> np.ndar
     return close & alive[:, None] & alive[None, :]
 
 
+_BY_SENDER_TICK = operator.attrgetter("sender", "tick")
+
+
 class Channel:
     """Holds broadcasts in flight; :meth:`transmit` schedules, :meth:`due` delivers."""
 
@@ -85,8 +89,11 @@ class Channel:
             dropped = np.zeros_like(sent)
         passed = sent & ~dropped
         by_sender = {b.sender: b for b in broadcasts}
-        for s, r in zip(*np.nonzero(passed)):
-            self._pending[tick + int(delay[s, r])].append((int(r), by_sender[int(s)]))
+        senders, receivers = np.nonzero(passed)
+        due_at = (tick + delay[senders, receivers]).tolist()
+        pending = self._pending
+        for s, r, at in zip(senders.tolist(), receivers.tolist(), due_at):
+            pending[at].append((r, by_sender[s]))
         return TransmitResult(in_range, sent, dropped, passed)
 
     def due(self, tick: int) -> dict[int, list[Broadcast]]:
@@ -95,7 +102,7 @@ class Channel:
         for receiver, b in self._pending.pop(tick, []):
             out[receiver].append(b)
         for items in out.values():
-            items.sort(key=lambda b: (b.sender, b.tick))
+            items.sort(key=_BY_SENDER_TICK)
         return out
 
     def in_flight(self) -> np.ndarray:

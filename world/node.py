@@ -67,12 +67,35 @@ class _TickDone:
     triggered: np.ndarray
     result: TransmitResult
     cmds: dict
-    sent: dict  # receiver -> (sender, seq) -> sent tick
+    given: dict  # receiver -> the broadcasts its rx carried
     missing: list[int]
     tick_s: float
     uplink_gaps: np.ndarray
     late_delivered: np.ndarray
     late_broadcasts: np.ndarray
+
+
+def _receipt(given: list[Broadcast], refused: list[int], receiver: int, senders: list, receivers: list, ticks: list) -> None:
+    """Append the deliveries an rx carried to ``receiver``, less the rows it refused."""
+    skip = set(refused) if refused else ()
+    for row, b in enumerate(given):
+        if row not in skip:
+            senders.append(b.sender)
+            receivers.append(receiver)
+            ticks.append(b.tick)
+
+
+def _link_grids(n: int, tick: int, senders: list, receivers: list, ticks: list) -> tuple[np.ndarray, np.ndarray]:
+    """(N, N) delivered counts and the age (``tick`` - sent tick) of the newest delivery, -1 where none."""
+    delivered = np.zeros((n, n), dtype=np.uint8)
+    age = np.full((n, n), -1, dtype=np.int32)
+    if senders:
+        links = (np.array(senders, dtype=np.int64), np.array(receivers, dtype=np.int64))
+        np.add.at(delivered, links, 1)
+        newest = np.full((n, n), np.iinfo(np.int32).max, dtype=np.int64)
+        np.minimum.at(newest, links, tick - np.array(ticks, dtype=np.int64))
+        age = np.where(delivered > 0, newest, -1).astype(np.int32)
+    return delivered, age
 
 
 class Inbox:
@@ -324,19 +347,23 @@ class World:
         result = self.channel.transmit(tick, broadcasts, self.q, alive, self.scenario.limits.rho_com, loss, delay)
         return uplink_gaps, result, self.channel.due(tick)
 
-    def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, dict[tuple[int, int], int]]:
+    def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, list[Broadcast]]:
         """One message per live agent: its pose, what it senses, what the radio delivered.
-        Returns, per receiver, (sender, seq) -> sent tick of what it was given."""
+        Returns, per receiver, the broadcasts it was given."""
         sensed = self.sensed_obstacles(alive, bodies)
-        sent: dict[int, dict[tuple[int, int], int]] = {}
-        rows: dict[Broadcast, list] = {}  # one wire row per broadcast, shared by its receivers
+        given: dict[int, list[Broadcast]] = {}
+        rows: dict[int, list] = {}  # id(broadcast) -> its wire row, built once for all its receivers
         q = self.q.tolist()
         for i in np.flatnonzero(alive).tolist():
-            items = due.get(i, [])
-            sent[i] = {(b.sender, b.seq): b.tick for b in items}
-            poses = [rows[b] if b in rows else rows.setdefault(b, b.wire_row) for b in items]
+            items = given[i] = due.get(i, [])
+            poses = []
+            for b in items:
+                row = rows.get(id(b))
+                if row is None:
+                    row = rows[id(b)] = b.wire_row
+                poses.append(row)
             self.pub_rx[i].put(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": q[i], "obs": sensed[i], "poses": poses}))
-        return sent
+        return given
 
     def _take_commands(self, cmds: dict, alive: np.ndarray) -> np.ndarray:
         """Take the commands in (zero-order hold for the missing ones, see :meth:`_hold_missing`);
@@ -352,22 +379,16 @@ class World:
             self.agent_rejects[i] = m.rej
         return triggered
 
-    def _confirmations(self, tick: int, cmds: dict, alive: np.ndarray, sent: dict) -> tuple[np.ndarray, np.ndarray]:
-        """The deliveries each receiver's command confirmed: (delivered, age) per directed link."""
-        n = self.form.n
-        delivered = np.zeros((n, n), dtype=np.uint8)
-        age = np.full((n, n), -1, dtype=np.int32)
+    def _confirmations(self, tick: int, cmds: dict, alive: np.ndarray, given: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The deliveries the commands confirmed: a command of tick k is the receipt of rx(k), so
+        every broadcast that rx carried was delivered, except the rows the agent refused.
+        Returns (delivered count, age of the newest) per directed link."""
+        senders, receivers, ticks = [], [], []
         for a, m in cmds.items():
             i = a - 1
-            if not alive[i]:
-                continue
-            table = sent.get(i, {})
-            for sender1, seq in m.rx:
-                sent_tick = table.get((sender1 - 1, seq))
-                if sent_tick is not None:
-                    delivered[sender1 - 1, i] += 1
-                    age[sender1 - 1, i] = tick - sent_tick
-        return delivered, age
+            if alive[i]:
+                _receipt(given.get(i, ()), m.refused, i, senders, receivers, ticks)
+        return _link_grids(self.form.n, tick, senders, receivers, ticks)
 
     def _hold_missing(self, cmds: dict, live: set[int]) -> list[int]:
         """Live agents without a command this tick keep their last one (zero-order hold) for up to
@@ -389,14 +410,14 @@ class World:
         late_broadcasts = np.zeros(n, dtype=np.int64)
         with self.inbox.cond:
             late, self.inbox.late_cmds = self.inbox.late_cmds, []
+        senders, receivers, ticks = [], [], []
         for m in late:
             i = m.id - 1
-            table = history.get(m.k, {}).get(i, {})
-            for sender1, seq in m.rx:
-                if (sender1 - 1, seq) in table:
-                    late_delivered[sender1 - 1, i] += 1
+            _receipt(history.get(m.k, {}).get(i, ()), m.refused, i, senders, receivers, ticks)
             if m.next is not None:
                 late_broadcasts[i] += 1
+        if senders:
+            np.add.at(late_delivered, (np.array(senders, dtype=np.int64), np.array(receivers, dtype=np.int64)), 1)
         return late_delivered, late_broadcasts
 
     def _run_ticks(self) -> int:
@@ -433,8 +454,8 @@ class World:
             uplink_gaps, result, due = self._relay(tick, broadcasts, alive, conditions)
             t1 = time.monotonic()
             self.inbox.open("cmd", tick, live)
-            sent = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
-            history[tick] = sent
+            given = self._send_ticks(tick, alive, np.flatnonzero(self.ever_alive & ~alive), due)
+            history[tick] = given
             history.pop(tick - 256, None)
             t_sent = time.monotonic()
             # the previous tick's telemetry goes out while the agents compute this tick's commands
@@ -450,7 +471,7 @@ class World:
             missing = self._hold_missing(cmds, live)
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
-            pending = _TickDone(tick, leader, self.q, u, alive, self.srm_active.copy(), triggered, result, cmds, sent,
+            pending = _TickDone(tick, leader, self.q, u, alive, self.srm_active.copy(), triggered, result, cmds, given,
                                 missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts)
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
@@ -501,7 +522,7 @@ class World:
     def _telemetry_of(self, done: _TickDone) -> bytes:
         """The telemetry of a finished tick: the deliveries its commands confirmed, the heading, the
         payload.  Built while the agents compute the next tick (called once per tick, in order)."""
-        delivered, age = self._confirmations(done.tick, done.cmds, done.alive, done.sent)
+        delivered, age = self._confirmations(done.tick, done.cmds, done.alive, done.given)
         self.heading = engine.update_heading(self.heading, done.u)
         return self._telemetry(done.tick, done.leader, done.q, done.u, self.heading, done.alive, done.srm_active, done.triggered,
                                done.result, delivered, age, done.missing, done.tick_s, done.uplink_gaps, done.late_delivered,

@@ -156,8 +156,8 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             # world: rx(k) to every live agent
             world.inbox.open("cmd", tick, live)
             t = pc()
-            sent = world._send_ticks(tick, alive, np.flatnonzero(world.ever_alive & ~alive), due)
-            history[tick] = sent
+            given = world._send_ticks(tick, alive, np.flatnonzero(world.ever_alive & ~alive), due)
+            history[tick] = given
             history.pop(tick - 256, None)
             add("world: _send_ticks (sensing, build+encode N rx)", t)
             # agents: rx(k) -> cmd(k) carrying the broadcast for k + 1
@@ -183,7 +183,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             late_delivered, late_broadcasts = world._take_late_commands(history)
             missing = world._hold_missing(cmds, live)
             u = np.where(alive[:, None], world.u_hold, 0.0)
-            done = _TickDone(tick, leader, world.q, u, alive, world.srm_active.copy(), triggered, result, cmds, sent,
+            done = _TickDone(tick, leader, world.q, u, alive, world.srm_active.copy(), triggered, result, cmds, given,
                              missing, 0.0, uplink_gaps, late_delivered, late_broadcasts)
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
             add("world: take commands, late, hold, next broadcasts", t)
@@ -206,7 +206,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             engine.stop_reached(world.q, world.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance)
             add("world: physics.step + stop_reached", t)
             answered += len(cmds)
-            delivered_total += int(delivered.sum())
+            delivered_total += sum(len(g) for g in given.values())
             if missing or len(broadcasts) != n:
                 raise RuntimeError(f"tick {tick}: agents {missing} did not answer")
         rejects = dict(world.inbox.rejects) | {f"agent {b.id}": sum(b.rejects.values()) for b in brains if b.rejects}

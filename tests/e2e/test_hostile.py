@@ -33,8 +33,8 @@ def garbage_payloads(run_id: str, n: int) -> list[tuple[str, bytes]]:
     for i in range(1, n + 1):
         for k in range(0, 400, 7):
             nan = {"v": 1, "kind": "state", "id": i, "k": k, "q": [math.nan, 0.0], "obs": []}
-            inf = {"v": 1, "kind": "cmd", "id": i, "k": k, "u": [math.inf, 1.0], "srm": False, "trig": False, "rx": [], "rej": 0}
-            spoof = {"v": 1, "kind": "cmd", "id": i % n + 1, "k": k, "u": [0.1, 0.1], "srm": False, "trig": False, "rx": [], "rej": 0}
+            inf = {"v": 1, "kind": "cmd", "id": i, "k": k, "u": [math.inf, 1.0], "srm": False, "trig": False, "refused": [], "rej": 0}
+            spoof = {"v": 1, "kind": "cmd", "id": i % n + 1, "k": k, "u": [0.1, 0.1], "srm": False, "trig": False, "refused": [], "rej": 0}
             pose = {"v": 1, "kind": "pose", "id": i, "k": k, "seq": 1, "q": [math.inf, 0.0], "t": 0.0}
             rx = {"v": 1, "kind": "rx", "id": i, "k": k, "poses": [[i % n + 1, k, 1, math.nan, 0.0]]}
             out += [(f"{p}/world/state/{i}", msgpack.packb(nan)), (f"{p}/agent/{i}/cmd", msgpack.packb(inf)),

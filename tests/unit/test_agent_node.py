@@ -59,7 +59,7 @@ def test_agent_replies_validate_against_the_wire_models(triangle):
     msg = rx(brain, 0, poses=[(2, 0, 1, -2.5, -4.0), (3, 0, 1, -6.0, -2.6)], obs=[(0.0, 1.5)])
     cmd = roundtrip(brain.on_rx(wire.decode(wire.encode(msg), wire.RxMsg, 1)), wire.CmdMsg, 1)
     assert (cmd.id, cmd.k) == (1, 0)
-    assert cmd.rx == [(2, 1), (3, 1)]
+    assert cmd.refused == []  # both deliveries received
     assert cmd.rej == 0
     assert all(np.isfinite(cmd.u)) and np.hypot(*cmd.u) <= triangle.limits.v_max * (1 + 1e-12)
     assert np.hypot(*cmd.u) > 0  # out of formation: it moves
@@ -181,7 +181,7 @@ def test_a_restarted_brain_takes_rx_at_any_tick_without_state(triangle):
     for k in (0, 1, 57, 1 << 40):
         brain = AgentBrain(triangle, 2)
         cmd = roundtrip(brain.on_rx(rx(brain, k, poses=[(3, k, 9, -6.0, -2.6)])), wire.CmdMsg, 2)
-        assert (cmd.k, cmd.next[0], cmd.rx) == (k, 1, [(3, 9)])  # its broadcasts count from 1 again
+        assert (cmd.k, cmd.next[0], cmd.refused) == (k, 1, [])  # its broadcasts count from 1 again
         assert brain.answered == brain.tick == k
         assert sum(brain.rejects.values()) == 0
         assert brain.on_rx(rx(brain, k + 1))["next"][0] == 2
@@ -196,7 +196,7 @@ def test_agent_ignores_bad_deliveries(triangle):
     # its own broadcast, a sender beyond N and a broadcast from the future are not used
     msg = rx(brain, 5, poses=[(1, 5, 1, 0.0, 0.0), (9, 5, 1, 0.0, 0.0), (2, 6, 1, 0.0, 0.0), (3, 5, 4, -6.0, -2.6)])
     cmd = roundtrip(brain.on_rx(msg), wire.CmdMsg, 1)
-    assert cmd.rx == [(3, 4)]
+    assert cmd.refused == [0, 1, 2]  # rows of the rx, the last one received
     assert brain.rejects["bad_delivery"] == 3
     assert cmd.rej == sum(brain.rejects.values()) == 4
     assert set(brain.table) == {2}
@@ -496,7 +496,7 @@ def test_world_messages_validate_and_the_loop_matches_the_engine(threaded):
             for sender, tick, seq, x, y in m.poses:
                 assert (tick, seq) == (k, k + 1), (a, k, sender)
                 assert hexes((x, y)) == hexes(run.q_at(k)[sender - 1]), (a, k, sender)
-            assert sorted(cmd["rx"]) == sorted([p[0], p[2]] for p in m.poses)
+            assert cmd["refused"] == []  # the command is the receipt of every delivery of rx(k)
     # every broadcast in range reached its receiver, and the receivers confirmed it
     for t in run.telemetry[:40]:
         in_range = np.frombuffer(t["in_range"], np.uint8).reshape(n, n)

@@ -1,0 +1,68 @@
+"""The world's loss accounting from the commands: a command of tick k is the receipt of rx(k),
+less the rows the agent refused (world/node.py ``_confirmations``, ``_take_late_commands``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from licm_swarm import wire
+from licm_swarm.scenarios import resolve
+from licm_swarm.world.channel import Broadcast
+from licm_swarm.world.node import World
+from licm_swarm.zsession import Endpoints
+
+
+def cmd(agent: int, k: int, refused=(), next_=(1, 0.0, 0.0, 0.0)) -> wire.CmdView:
+    payload = wire.encode_raw({"v": 1, "kind": "cmd", "id": agent, "k": k, "u": [0.0, 0.0], "refused": list(refused), "next": list(next_)})
+    return wire.decode_cmd(payload, agent)
+
+
+def world() -> World:
+    w = World(resolve(shape="triangle"), "unit", Endpoints())
+    w.alive[:] = True
+    return w
+
+
+def given_at_10() -> dict[int, list[Broadcast]]:
+    # receiver 0 got 1's broadcast of tick 10 and two of 2's (ticks 7 and 9: a delayed channel);
+    # receiver 1 got 0's of tick 10; receiver 2 got nothing
+    return {0: [Broadcast(1, 10, 11, (0.0, 0.0)), Broadcast(2, 7, 8, (1.0, 1.0)), Broadcast(2, 9, 10, (1.0, 1.5))],
+            1: [Broadcast(0, 10, 11, (2.0, 2.0))], 2: []}
+
+
+def test_every_delivery_of_an_answered_rx_is_confirmed_with_the_age_of_the_newest():
+    w = world()
+    delivered, age = w._confirmations(10, {1: cmd(1, 10), 2: cmd(2, 10), 3: cmd(3, 10)}, w.alive, given_at_10())
+    expected = np.zeros((3, 3), np.uint8)
+    expected[1, 0], expected[2, 0], expected[0, 1] = 1, 2, 1  # [sender, receiver]
+    assert delivered.tolist() == expected.tolist()
+    assert (age[1, 0], age[2, 0], age[0, 1]) == (0, 1, 0)  # 2 -> 0: the newest of the two is 1 tick old
+    assert (age[delivered == 0] == -1).all()
+
+
+def test_refused_rows_and_unanswered_receivers_are_not_confirmed():
+    w = world()
+    # agent 1 refused row 1 (2's broadcast of tick 7); agent 2 did not answer
+    delivered, age = w._confirmations(10, {1: cmd(1, 10, refused=[1])}, w.alive, given_at_10())
+    assert delivered[:, 0].tolist() == [0, 1, 1] and age[2, 0] == 1
+    assert delivered[:, 1].tolist() == [0, 0, 0] and (age[:, 1] == -1).all()
+    # a row number beyond the rx and a repeated one change nothing
+    again, _ = w._confirmations(10, {1: cmd(1, 10, refused=[1, 1, 99])}, w.alive, given_at_10())
+    assert again.tolist() == delivered.tolist()
+    # a dead receiver's command is not taken
+    w.alive[0] = False
+    none, _ = w._confirmations(10, {1: cmd(1, 10)}, w.alive, given_at_10())
+    assert not none.any()
+
+
+def test_a_late_command_confirms_its_rx_as_delivered_late():
+    w = world()
+    w.inbox.late_cmds = [cmd(1, 10, refused=[0]), cmd(2, 10, next_=(3, 0.0, 0.0, 0.0))]
+    late_delivered, late_broadcasts = w._take_late_commands({10: given_at_10()})
+    assert late_delivered[:, 0].tolist() == [0, 0, 2] and late_delivered[:, 1].tolist() == [1, 0, 0]
+    assert late_broadcasts.tolist() == [1, 1, 0]
+    assert w.inbox.late_cmds == []
+    # a late command for a tick the history no longer holds confirms nothing, but its broadcast came
+    w.inbox.late_cmds = [cmd(3, 2)]
+    late_delivered, late_broadcasts = w._take_late_commands({10: given_at_10()})
+    assert not late_delivered.any() and late_broadcasts.tolist() == [0, 0, 1]
