@@ -12,9 +12,10 @@ from typing import Callable
 from licm_swarm.bench.procs import Group, group
 
 CLI = [sys.executable, "-m", "licm_swarm.cli"]
-# the polygon arrives after a few hundred ticks; a formation tolerance it never reaches runs every
-# run to k_max, so each figure covers the same number of ticks
-NO_EARLY_STOP = ("--set", "stop.formation_tolerance=1e-9")
+# the polygon arrives after a few hundred ticks; tolerances it does not reach before k_max (it
+# converges geometrically: about 1,200 ticks to 1e-12 at N = 6) run every run to k_max, so each
+# figure covers the same number of ticks
+NO_EARLY_STOP = ("--set", "stop.formation_tolerance=1e-12", "--set", "stop.arrival_tolerance=1e-12")
 
 
 class RunFailed(RuntimeError):

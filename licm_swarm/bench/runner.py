@@ -30,7 +30,7 @@ class Plan:
     floor_direct_topologies: tuple[str, ...] = ("peer",)  # also with callbacks in Zenoh's own thread (indirect=False)
     lockstep_sizes: tuple[int, ...] = (3, 6, 12, 24, 48)
     lockstep_router_from: int = 24  # also --topology router for N >= this
-    lockstep_k_max: dict[int, int] = field(default_factory=lambda: {3: 600, 6: 600, 12: 400, 24: 300, 48: 200})
+    lockstep_k_max: dict[int, int] = field(default_factory=lambda: {3: 1000, 6: 1000, 12: 800, 24: 600, 48: 300})
     realtime_sizes: tuple[int, ...] = (6, 24)
     realtime_rates: tuple[float, ...] = (20.0, 50.0)
     realtime_seconds: float = 8.0  # k_max = rate * seconds
