@@ -27,6 +27,7 @@ import signal
 import sys
 import threading
 import time
+from array import array
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,16 +87,28 @@ def _receipt(given: list[Broadcast], refused: list[int], receiver: int, senders:
 
 
 def _link_grids(n: int, tick: int, senders: list, receivers: list, ticks: list) -> tuple[np.ndarray, np.ndarray]:
-    """(N, N) delivered counts and the age (``tick`` - sent tick) of the newest delivery, -1 where none."""
-    delivered = np.zeros((n, n), dtype=np.uint8)
-    age = np.full((n, n), -1, dtype=np.int32)
-    if senders:
-        links = (np.array(senders, dtype=np.int64), np.array(receivers, dtype=np.int64))
-        np.add.at(delivered, links, 1)
-        newest = np.full((n, n), np.iinfo(np.int32).max, dtype=np.int64)
-        np.minimum.at(newest, links, tick - np.array(ticks, dtype=np.int64))
-        age = np.where(delivered > 0, newest, -1).astype(np.int32)
-    return delivered, age
+    """(N, N) delivered counts (saturating at 255) and the age (``tick`` - sent tick) of the newest
+    delivery, -1 where none.  Plain Python into flat buffers: a few hundred entries per tick, where
+    numpy's ``ufunc.at`` costs more to set up than the loop."""
+    count = bytearray(n * n)
+    age = array("i", [-1]) * (n * n)
+    for s, r, t in zip(senders, receivers, ticks):
+        link = s * n + r
+        if count[link] < 255:
+            count[link] += 1
+        a = tick - t
+        if age[link] < 0 or a < age[link]:
+            age[link] = a
+    return np.frombuffer(count, dtype=np.uint8).reshape(n, n), np.frombuffer(age, dtype=np.intc).reshape(n, n).astype(np.int32, copy=False)
+
+
+def _le(a: np.ndarray, dtype: str) -> bytes:
+    """The bytes of ``a`` as little-endian ``dtype``, without a copy when it already is (bools are
+    one byte, 0 or 1: the same bytes as uint8)."""
+    want = np.dtype(dtype)
+    if a.dtype == want or (a.dtype == np.bool_ and want == np.uint8):
+        return a.tobytes()
+    return a.astype(want).tobytes()
 
 
 class Inbox:
@@ -534,21 +547,21 @@ class World:
                    late_delivered: np.ndarray | None = None, late_broadcasts: np.ndarray | None = None) -> bytes:
         """One tick for the supervisor: poses at tick k, applied commands, and per-link counts as (N, N) byte grids."""
         n = self.form.n
-        empty = np.zeros((n, n), dtype=np.uint8)
+        empty = bytes(n * n)
 
         def grid(a: np.ndarray | None) -> bytes:
-            return (empty if a is None else a.astype(np.uint8)).tobytes()
+            return empty if a is None else _le(a, "u1")
 
         return wire.encode_raw({
             "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": leader,
-            "q": q.astype("<f8").tobytes(), "u": np.asarray(u, "<f8").tobytes(),
-            "heading": heading.astype("<f8").tobytes(), "alive": alive.astype(np.uint8).tobytes(),
-            "srm": srm_active.astype(np.uint8).tobytes(), "trig": triggered.astype(np.uint8).tobytes(),
+            "q": _le(q, "<f8"), "u": _le(np.asarray(u), "<f8"),
+            "heading": _le(heading, "<f8"), "alive": _le(alive, "u1"),
+            "srm": _le(srm_active, "u1"), "trig": _le(triggered, "u1"),
             "in_range": grid(result.in_range if result else None), "sent": grid(result.sent if result else None),
-            "dropped": grid(result.dropped if result else None), "delivered": delivered.astype(np.uint8).tobytes(),
-            "age": age.astype("<i4").tobytes(), "uplink_gaps": uplink_gaps.astype("<i8").tobytes(),
+            "dropped": grid(result.dropped if result else None), "delivered": _le(delivered, "u1"),
+            "age": _le(age, "<i4"), "uplink_gaps": _le(uplink_gaps, "<i8"),
             "late_delivered": grid(late_delivered),
-            "late_broadcasts": (np.zeros(n, np.int64) if late_broadcasts is None else late_broadcasts).astype("<i8").tobytes(),
+            "late_broadcasts": bytes(8 * n) if late_broadcasts is None else _le(late_broadcasts, "<i8"),
             "late": [int(a) for a in late], "tick_s": tick_s,
             "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": int(self.agent_rejects.sum()),
         })

@@ -3,9 +3,9 @@
 ``python -m licm_swarm.bench.profile --agents 6 --k-max 3000 [--py-spy DIR]``
 
 CPU seconds (user + system, all threads) are read from ``/proc/<pid>/stat`` once the ticks
-have started (``trajectory.csv`` has rows) and again just before each process exits; divided
-by the ticks in between they give milliseconds of CPU per tick for the world, each agent and the
-supervisor.  On two cores their sum bounds the lockstep rate: ticks/s <= 2000 / (sum ms/tick).
+have started (``trajectory.csv`` has rows) and again each time new rows arrive, the last reading
+before the run ends counting (shutting down is not a per-tick cost); divided by the ticks in
+between they give milliseconds of CPU per tick for the world, each agent and the supervisor.  On two cores their sum bounds the lockstep rate: ticks/s <= 2000 / (sum ms/tick).
 With ``--py-spy DIR`` (``pip install py-spy``), the world, agent 1 and the supervisor are also
 sampled (``py-spy record --nonblocking --format raw``) and the hottest functions printed.
 """
@@ -92,22 +92,24 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
                     args += ["--duration", str(int(spy_seconds))]
                 spies[name] = g.start(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         last = dict(cpu0)
+        last_ticks = 0
         thr1 = dict(thr0)
         thr_ticks = 0
         size = _size(csv)
         while any(pid_alive(p) for k, p in pids.items() if k != "supervisor"):
-            for k, p in pids.items():
-                c = cpu_seconds(p)
-                if c is not None:
-                    last[k] = c
-            if _size(csv) != size:  # new ticks were written: the threads are still ticking, take their split now
+            if _size(csv) != size:  # new ticks were written: still ticking, take the CPU figures now
+                # (not at exit: closing sessions and writing results are not per-tick costs)
                 size = _size(csv)
+                ticks_now = _csv_ticks(csv, n) - tick0
+                snap_cpu = {k: cpu_seconds(p) for k, p in pids.items()}
                 snap = {k: thread_cpu(pids[k]) for k in THREADS_OF}
+                if all(v is not None for v in snap_cpu.values()):
+                    last, last_ticks = snap_cpu, ticks_now
                 if all(snap.values()):
-                    thr1, thr_ticks = snap, _csv_ticks(csv, n) - tick0
+                    thr1, thr_ticks = snap, ticks_now
             time.sleep(0.02)
-        state.update(t0=t0, tick0=tick0, cpu0=cpu0, cpu1=last, wall=time.monotonic() - t0, thr0=thr0, thr1=thr1,
-                     thr_ticks=thr_ticks)
+        state.update(t0=t0, tick0=tick0, cpu0=cpu0, cpu1=last, cpu_ticks=last_ticks, wall=time.monotonic() - t0, thr0=thr0,
+                     thr1=thr1, thr_ticks=thr_ticks)
         for s in spies.values():
             try:
                 s.wait(timeout=20)  # py-spy writes its file when the target exits
@@ -134,7 +136,7 @@ def profile_up(n: int, k_max: int, out: Path, topology: str = "peer", py_spy: Pa
 def cpu_summary(n: int, topology: str, m: dict, state: dict) -> dict:
     if not state:
         return {"n": n, "topology": topology, "ticks": m.get("ticks"), "cpu_ms_per_tick": {}}
-    ticks = (m.get("ticks") or 0) - state["tick0"]
+    ticks = state.get("cpu_ticks") or 0
     per_tick = {k: (state["cpu1"][k] - state["cpu0"][k]) * 1e3 / ticks for k in state["cpu0"]
                 if state["cpu0"][k] is not None and ticks > 0}
     agents = [v for k, v in per_tick.items() if k.startswith("agent-")]
