@@ -53,6 +53,7 @@ class _Round:
     tick: int = -1
     expected: set[int] = field(default_factory=set)
     got: dict[int, object] = field(default_factory=dict)
+    closed: bool = False  # the tick loop has taken the answers
 
 
 @dataclass
@@ -151,8 +152,8 @@ class Inbox:
             return
         with self.cond:
             r = self.round
-            if kind != r.kind or msg.k != r.tick:
-                if msg.k < r.tick or (msg.k == r.tick and kind == "pose" and r.kind == "cmd"):
+            if kind != r.kind or msg.k != r.tick or r.closed:
+                if msg.k < r.tick or (msg.k == r.tick and (r.closed or (kind == "pose" and r.kind == "cmd"))):
                     self.late[agent] += 1
                     if kind == "cmd" and len(self.late_cmds) < 100_000:
                         self.late_cmds.append(msg)
@@ -167,13 +168,16 @@ class Inbox:
                 self.cond.notify_all()
 
     def wait(self, until: float) -> dict[int, object]:
-        """Block until every expected agent answered or the monotonic time ``until``."""
+        """Block until every expected agent answered or the monotonic time ``until``; then the
+        round is closed: an answer for it that comes later is late (counted, kept for the
+        accounting), never silently dropped."""
         with self.cond:
             while not self.stopping and not (self.round.expected - self.dead) <= self.round.got.keys():
                 remaining = until - time.monotonic()
                 if remaining <= 0:
                     break
                 self.cond.wait(remaining)
+            self.round.closed = True
             return dict(self.round.got)
 
 

@@ -66,3 +66,37 @@ def test_a_late_command_confirms_its_rx_as_delivered_late():
     w.inbox.late_cmds = [cmd(3, 2)]
     late_delivered, late_broadcasts = w._take_late_commands({10: given_at_10()})
     assert not late_delivered.any() and late_broadcasts.tolist() == [0, 0, 1]
+
+
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr = key
+        self.payload = self
+        self._payload = payload
+
+    def to_bytes(self) -> bytes:
+        return self._payload
+
+
+def test_an_answer_after_the_wait_is_late_not_lost():
+    # the deadline passed with agent 3 missing; its command then comes before the next round
+    # opens: it must be kept as late (its receipt and its broadcast are accounted), not dropped
+    # into the closed round
+    w = world()
+    keys = w.keys
+    w.inbox.open("cmd", 5, {1, 2, 3})
+    for a in (1, 2):
+        w.inbox.offer(_Sample(keys.cmd(a), wire.encode_raw({"v": 1, "kind": "cmd", "id": a, "k": 5, "u": [0.0, 0.0]})))
+    got = w.inbox.wait(0.0)  # deadline already over
+    assert sorted(got) == [1, 2]
+    w.inbox.offer(_Sample(keys.cmd(3), wire.encode_raw({"v": 1, "kind": "cmd", "id": 3, "k": 5, "u": [0.0, 0.0],
+                                                         "next": [6, 0.0, 0.0, 0.0]})))
+    assert [(m.id, m.k) for m in w.inbox.late_cmds] == [(3, 5)]
+    assert w.inbox.late[3] == 1 and 3 not in w.inbox.round.got
+    # a duplicate of an answer that was taken is late too, not a second answer
+    w.inbox.offer(_Sample(keys.cmd(1), wire.encode_raw({"v": 1, "kind": "cmd", "id": 1, "k": 5, "u": [0.0, 0.0]})))
+    assert w.inbox.late[1] == 1
+    # the next round takes answers again
+    w.inbox.open("cmd", 6, {1, 2, 3})
+    w.inbox.offer(_Sample(keys.cmd(3), wire.encode_raw({"v": 1, "kind": "cmd", "id": 3, "k": 6, "u": [0.0, 0.0]})))
+    assert 3 in w.inbox.round.got
