@@ -2,14 +2,16 @@
 
 It answers the world's message of every tick, ``rx(k)`` (its own pose from localisation, the
 obstacles it senses and the pose broadcasts the radio delivered): it updates its neighbour table,
-computes its command with :func:`licm_swarm.agent.control.licm_commands` (one agent, ``B = 1``)
-and publishes ``cmd(k)``, which also carries its pose broadcast for tick ``k + 1`` - the pose the
-command leads to, by the world's own integration function.  Tick 0 starts with ``state(0)``,
-answered by the first broadcast ``pose(0)``.
+computes its command with :func:`licm_swarm.agent.control.one_agent_command` (the control law
+for one agent in plain floats, bit-identical to the batch path the engine uses) and publishes
+``cmd(k)``: the receipt of ``rx(k)`` (the rows it refused, normally none), and its pose broadcast
+for tick ``k + 1`` - the pose the command leads to, by the world's own integration function.
+Tick 0 starts with ``state(0)``, answered by the first broadcast ``pose(0)``.
 
 A neighbour whose latest pose is older than ``channel.stale_after`` ticks is dropped.  Every
-payload is validated; a bad one is counted and ignored.  The work is small (about 60 us), so it
-runs in the subscriber's callback, with no further hand-off to another Python thread.
+payload is validated; a bad one is counted and ignored.  The work is small (30-50 us of thread
+CPU per tick in a running process), so it runs in the subscriber's callback, with no further
+hand-off to another Python thread; no numpy on that path (its per-call cost exceeds the arithmetic).
 """
 
 from __future__ import annotations
