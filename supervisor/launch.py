@@ -281,6 +281,7 @@ class Supervisor:
                 try:
                     kind, payload = self.watch.inbox.get(timeout=0.1)
                 except queue.Empty:
+                    writer.flush()  # no tick for 0.1 s (a frozen agent, the end): the pending batch goes to disk now
                     self._check_children()
                     if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
                         session.put(self.keys.ctl, start)  # a start lost before the world listened
@@ -303,7 +304,8 @@ class Supervisor:
                     for a in tel.late:
                         writer.event("late", tel.record.tick, agent=a)
                     progress.update(tel, self.form, links)
-                    self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
+                    if self.faults.pending:  # (nothing to do without process faults)
+                        self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
                     if final_tick is not None and tel.record.tick >= final_tick:
                         break
                 elif kind == "status":
@@ -437,8 +439,10 @@ class Progress:
             self.live.start()
 
     def update(self, tel, form: Formation, links: LinkStats) -> None:  # noqa: ANN001
+        if not self.enabled:
+            return
         now = time.monotonic()
-        if not self.enabled or now - self.last < (0.2 if self.tty else 2.0):
+        if now - self.last < (0.2 if self.tty else 2.0):
             return
         rec = tel.record
         err = physics.formation_errors(rec.q, form.offsets, rec.leader, rec.alive)

@@ -17,32 +17,121 @@ Broadcasts that never reached the relay at all show as gaps in the sender's sequ
 from __future__ import annotations
 
 import csv
+import functools
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from licm_swarm import wire
-from licm_swarm.engine import TickRecord
+
+# telemetry fields as (N, N) or (N,) grids: key, dtype, shape for n agents (the order of the checks)
+_RECORD_FIELDS: tuple[tuple[str, str, bool], ...] = (  # key, dtype, (n, 2) rather than (n,)
+    ("q", "<f8", True), ("u", "<f8", True), ("heading", "<f8", False),
+    ("alive", "u1", False), ("srm", "u1", False), ("trig", "u1", False),
+)
+_LINK_FIELDS: tuple[tuple[str, str, bool], ...] = (  # key, dtype, (n, n) rather than (n,)
+    ("in_range", "u1", True), ("sent", "u1", True), ("dropped", "u1", True), ("delivered", "u1", True),
+    ("age", "<i4", True), ("uplink_gaps", "<i8", False), ("late_delivered", "u1", True), ("late_broadcasts", "<i8", False),
+)
 
 
-@dataclass
+@functools.lru_cache(maxsize=8)
+def _layout(n: int) -> tuple[tuple[str, int], ...]:
+    """(key, expected byte length) of every grid, in the order :func:`decode_telemetry` checks them."""
+    rec = [(k, n * (2 if pair else 1) * np.dtype(dt).itemsize) for k, dt, pair in _RECORD_FIELDS]
+    links = [(k, n * (n if square else 1) * np.dtype(dt).itemsize) for k, dt, square in _LINK_FIELDS]
+    return tuple(rec + links)
+
+
+def _view(raw: bytes, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
+    return arr.astype(bool) if dtype == "u1" else arr.copy()
+
+
+class TelemetryRecord:
+    """One tick's :class:`licm_swarm.engine.TickRecord` as it came in: the fields stay the bytes
+    they arrived in (``raw``), which :class:`RunWriter` and :class:`LinkStats` join per batch; the
+    arrays are made on access (copies: nothing downstream shares or mutates the buffers)."""
+
+    __slots__ = ("leader", "n", "raw", "tick")
+
+    def __init__(self, tick: int, leader: int, n: int, raw: dict[str, bytes]) -> None:
+        self.tick, self.leader, self.n, self.raw = tick, leader, n, raw
+
+    @property
+    def q(self) -> np.ndarray:
+        return _view(self.raw["q"], "<f8", (self.n, 2))
+
+    @property
+    def u(self) -> np.ndarray:
+        return _view(self.raw["u"], "<f8", (self.n, 2))
+
+    @property
+    def heading(self) -> np.ndarray:
+        return _view(self.raw["heading"], "<f8", (self.n,))
+
+    @property
+    def alive(self) -> np.ndarray:
+        return _view(self.raw["alive"], "u1", (self.n,))
+
+    @property
+    def srm_active(self) -> np.ndarray:
+        return _view(self.raw["srm"], "u1", (self.n,))
+
+    @property
+    def triggered(self) -> np.ndarray:
+        return _view(self.raw["trig"], "u1", (self.n,))
+
+
 class Telemetry:
-    record: TickRecord
-    in_range: np.ndarray
-    sent: np.ndarray
-    dropped: np.ndarray
-    delivered: np.ndarray
-    age: np.ndarray
-    uplink_gaps: np.ndarray
-    late_delivered: np.ndarray
-    late_broadcasts: np.ndarray
-    late: list[int]
-    tick_s: float
-    world_rejects: int
-    agent_rejects: int
+    """One decoded telemetry message; the per-link grids, like the record's, are made on access."""
+
+    __slots__ = ("agent_rejects", "late", "n", "raw", "record", "tick_s", "world_rejects")
+
+    def __init__(self, record: TelemetryRecord, late: list[int], tick_s: float, world_rejects: int, agent_rejects: int) -> None:
+        self.record, self.late, self.tick_s = record, late, tick_s
+        self.world_rejects, self.agent_rejects = world_rejects, agent_rejects
+        self.n, self.raw = record.n, record.raw
+
+    def _grid(self, key: str, dtype: str, square: bool) -> np.ndarray:
+        return _view(self.raw[key], dtype, (self.n, self.n) if square else (self.n,))
+
+    def _count(self, key: str) -> np.ndarray:
+        return np.frombuffer(self.raw[key], dtype=np.uint8).reshape(self.n, self.n).astype(np.int64)
+
+    @property
+    def in_range(self) -> np.ndarray:
+        return self._grid("in_range", "u1", True)
+
+    @property
+    def sent(self) -> np.ndarray:
+        return self._count("sent")
+
+    @property
+    def dropped(self) -> np.ndarray:
+        return self._count("dropped")
+
+    @property
+    def delivered(self) -> np.ndarray:
+        return self._count("delivered")
+
+    @property
+    def age(self) -> np.ndarray:
+        return self._grid("age", "<i4", True)
+
+    @property
+    def uplink_gaps(self) -> np.ndarray:
+        return self._grid("uplink_gaps", "<i8", False)
+
+    @property
+    def late_delivered(self) -> np.ndarray:
+        return self._count("late_delivered")
+
+    @property
+    def late_broadcasts(self) -> np.ndarray:
+        return self._grid("late_broadcasts", "<i8", False)
 
 
 def _grid(data: dict, key: str, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -56,8 +145,24 @@ def _grid(data: dict, key: str, dtype: str, shape: tuple[int, ...]) -> np.ndarra
     return arr
 
 
+def _reject(data: dict, n: int) -> wire.Reject:
+    """Why grids failed the quick checks: each grid checked in turn, so the first bad one is named."""
+    try:
+        for key, dtype, pair in _RECORD_FIELDS:
+            _grid(data, key, dtype, (n, 2) if pair else (n,))
+        for key, dtype, square in _LINK_FIELDS:
+            _grid(data, key, dtype, (n, n) if square else (n,))
+    except wire.Reject as exc:
+        return exc
+    return wire.Reject("schema", "telemetry grids")  # not reached: the quick checks are the same tests
+
+
 def decode_telemetry(payload: bytes, n: int) -> Telemetry:
-    """Validate one telemetry payload for a run of ``n`` agents; raise :class:`wire.Reject`."""
+    """Validate one telemetry payload for a run of ``n`` agents; raise :class:`wire.Reject`.
+
+    Per tick this only checks (types, byte lengths, finite poses and commands); no array is
+    made until something reads one, and the writer and the link statistics read the bytes.
+    """
     data = wire.unpack(payload)
     if not isinstance(data, dict) or data.get("v") != wire.SCHEMA_VERSION or data.get("kind") != "telemetry":
         raise wire.Reject("schema", "not telemetry")
@@ -67,27 +172,18 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
     late = data.get("late", [])
     if not isinstance(late, list) or not all(type(a) is int for a in late):
         raise wire.Reject("schema", "telemetry late")
-    record = TickRecord(
-        tick=k,
-        q=_grid(data, "q", "<f8", (n, 2)).copy(),
-        u=_grid(data, "u", "<f8", (n, 2)).copy(),
-        heading=_grid(data, "heading", "<f8", (n,)).copy(),
-        alive=_grid(data, "alive", "u1", (n,)).astype(bool),
-        srm_active=_grid(data, "srm", "u1", (n,)).astype(bool),
-        triggered=_grid(data, "trig", "u1", (n,)).astype(bool),
-        leader=leader,
-    )
+    raw = {}
+    for key, size in _layout(n):
+        value = data.get(key)
+        if not isinstance(value, bytes) or len(value) != size:
+            raise _reject(data, n)
+        raw[key] = value
+    # one finiteness test over the three float fields; on failure the field-by-field checks say which
+    if not np.isfinite(np.frombuffer(raw["q"] + raw["u"] + raw["heading"], dtype="<f8")).all():
+        raise _reject(data, n)
     tick_s = data.get("tick_s", 0.0)
     return Telemetry(
-        record=record,
-        in_range=_grid(data, "in_range", "u1", (n, n)).astype(bool),
-        sent=_grid(data, "sent", "u1", (n, n)).astype(np.int64),
-        dropped=_grid(data, "dropped", "u1", (n, n)).astype(np.int64),
-        delivered=_grid(data, "delivered", "u1", (n, n)).astype(np.int64),
-        age=_grid(data, "age", "<i4", (n, n)).copy(),
-        uplink_gaps=_grid(data, "uplink_gaps", "<i8", (n,)).copy(),
-        late_delivered=_grid(data, "late_delivered", "u1", (n, n)).astype(np.int64),
-        late_broadcasts=_grid(data, "late_broadcasts", "<i8", (n,)).copy(),
+        TelemetryRecord(k, leader, n, raw),
         late=late,
         tick_s=float(tick_s) if isinstance(tick_s, (int, float)) else 0.0,
         world_rejects=int(data.get("world_rejects", 0)) if type(data.get("world_rejects", 0)) is int else 0,
@@ -96,32 +192,109 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
 
 
 class LinkStats:
-    """Per-link counters over a run, plus the per-tick delivery log (for range and delay checks)."""
+    """Per-link counters over a run, plus the per-tick delivery log (for range and delay checks).
+
+    :meth:`add` only keeps the tick's bytes; every :attr:`FOLD_TICKS` ticks (and before anything
+    reads the counters) they are summed and logged with one numpy operation per grid.
+    """
+
+    FOLD_TICKS = 256
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.sent = np.zeros((n, n), dtype=np.int64)
-        self.dropped = np.zeros((n, n), dtype=np.int64)
-        self.delivered = np.zeros((n, n), dtype=np.int64)
-        self.late = np.zeros((n, n), dtype=np.int64)
-        self.uplink_gaps = np.zeros(n, dtype=np.int64)
-        self.uplink_late = np.zeros(n, dtype=np.int64)
-        self.ticks: list[int] = []
-        self.log_in_range: list[np.ndarray] = []
-        self.log_delivered: list[np.ndarray] = []
-        self.log_age: list[np.ndarray] = []
+        self._sent = np.zeros((n, n), dtype=np.int64)
+        self._dropped = np.zeros((n, n), dtype=np.int64)
+        self._delivered = np.zeros((n, n), dtype=np.int64)
+        self._late = np.zeros((n, n), dtype=np.int64)
+        self._uplink_gaps = np.zeros(n, dtype=np.int64)
+        self._uplink_late = np.zeros(n, dtype=np.int64)
+        self._pending: list[tuple[int, dict[str, bytes]]] = []
+        self._ticks: list[int] = []
+        self._log_in_range: list[np.ndarray] = []  # (B, N, N) chunks
+        self._log_delivered: list[np.ndarray] = []
+        self._log_age: list[np.ndarray] = []
 
     def add(self, tel: Telemetry) -> None:
-        self.sent += tel.sent
-        self.dropped += tel.dropped
-        self.delivered += tel.delivered
-        self.late += tel.late_delivered
-        self.uplink_gaps += tel.uplink_gaps
-        self.uplink_late += tel.late_broadcasts
-        self.ticks.append(tel.record.tick)
-        self.log_in_range.append(tel.in_range)
-        self.log_delivered.append(tel.delivered.astype(np.uint8))
-        self.log_age.append(tel.age)
+        self._pending.append((tel.record.tick, tel.raw))
+        if len(self._pending) >= self.FOLD_TICKS:
+            self._fold()
+
+    def _fold(self) -> None:
+        pending, n = self._pending, self.n
+        if not pending:
+            return
+        b = len(pending)
+
+        def grids(key: str, dtype: str, square: bool) -> np.ndarray:
+            return np.frombuffer(b"".join([p[1][key] for p in pending]), dtype=dtype).reshape((b, n, n) if square else (b, n))
+
+        delivered = grids("delivered", "u1", True)
+        in_range = grids("in_range", "u1", True) != 0
+        age = grids("age", "<i4", True)
+        sums = [grids("sent", "u1", True), grids("dropped", "u1", True), delivered, grids("late_delivered", "u1", True),
+                grids("uplink_gaps", "<i8", False), grids("late_broadcasts", "<i8", False)]
+        sums = [s.sum(axis=0, dtype=np.int64) for s in sums]
+        # commit (as in RunWriter._write_batch: an interrupt finds the ticks either pending or folded)
+        self._pending = []
+        for total, add in zip((self._sent, self._dropped, self._delivered, self._late, self._uplink_gaps, self._uplink_late), sums):
+            total += add
+        self._ticks += [p[0] for p in pending]
+        self._log_in_range.append(in_range)
+        self._log_delivered.append(delivered)
+        self._log_age.append(age)
+
+    @property
+    def sent(self) -> np.ndarray:
+        """(N, N) broadcasts of i that reached the relay while j was in range."""
+        self._fold()
+        return self._sent
+
+    @property
+    def dropped(self) -> np.ndarray:
+        """(N, N) of those, dropped by the channel model."""
+        self._fold()
+        return self._dropped
+
+    @property
+    def delivered(self) -> np.ndarray:
+        """(N, N) received by j in time."""
+        self._fold()
+        return self._delivered
+
+    @property
+    def late(self) -> np.ndarray:
+        """(N, N) received by j after its tick's deadline."""
+        self._fold()
+        return self._late
+
+    @property
+    def uplink_gaps(self) -> np.ndarray:
+        """(N,) gaps in each sender's sequence numbers."""
+        self._fold()
+        return self._uplink_gaps
+
+    @property
+    def uplink_late(self) -> np.ndarray:
+        """(N,) broadcasts that reached the relay late."""
+        self._fold()
+        return self._uplink_late
+
+    @property
+    def ticks(self) -> list[int]:
+        """The ticks added, in order."""
+        self._fold()
+        return self._ticks
+
+    def log(self) -> dict[str, np.ndarray]:
+        """The per-tick grids: ``in_range`` (K, N, N) bool, ``delivered`` uint8 and ``age`` int32."""
+        self._fold()
+        n = self.n
+
+        def stack(chunks: list[np.ndarray], dtype: type) -> np.ndarray:
+            return np.concatenate(chunks).astype(dtype, copy=False) if chunks else np.zeros((0, n, n), dtype=dtype)
+
+        return {"in_range": stack(self._log_in_range, bool), "delivered": stack(self._log_delivered, np.uint8),
+                "age": stack(self._log_age, np.int32)}
 
     @property
     def uplink_lost(self) -> np.ndarray:
@@ -146,15 +319,16 @@ class LinkStats:
 
     def per_link(self, in_flight: np.ndarray | None = None) -> list[dict[str, Any]]:
         inc = self.incidental(in_flight)
+        sent, delivered, late, dropped = self._sent, self._delivered, self._late, self._dropped  # folded by incidental()
         rows = []
         for i in range(self.n):
             for j in range(self.n):
-                if i != j and self.sent[i, j]:
+                if i != j and sent[i, j]:
                     rows.append({
-                        "sender": i + 1, "receiver": j + 1, "sent": int(self.sent[i, j]), "delivered": int(self.delivered[i, j]),
-                        "late": int(self.late[i, j]),
-                        "injected_loss": int(self.dropped[i, j]), "incidental_loss": int(inc[i, j]),
-                        "loss_rate": round(1 - (self.delivered[i, j] + self.late[i, j]) / self.sent[i, j], 6),
+                        "sender": i + 1, "receiver": j + 1, "sent": int(sent[i, j]), "delivered": int(delivered[i, j]),
+                        "late": int(late[i, j]),
+                        "injected_loss": int(dropped[i, j]), "incidental_loss": int(inc[i, j]),
+                        "loss_rate": round(1 - (delivered[i, j] + late[i, j]) / sent[i, j], 6),
                     })
         return rows
 
@@ -165,12 +339,9 @@ class LinkStats:
             w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "late", "injected_loss", "incidental_loss", "loss_rate"])
             w.writeheader()
             w.writerows(rows)
-        k = len(self.ticks)
         np.savez_compressed(
             run_dir / "links.npz",
             tick=np.array(self.ticks, dtype=np.int64),
-            in_range=np.array(self.log_in_range, dtype=bool).reshape(k, self.n, self.n),
-            delivered=np.array(self.log_delivered, dtype=np.uint8).reshape(k, self.n, self.n),
-            age=np.array(self.log_age, dtype=np.int32).reshape(k, self.n, self.n),
+            **self.log(),
             sent=self.sent, dropped=self.dropped, delivered_total=self.delivered, late_total=self.late, uplink_lost=self.uplink_lost,
         )
