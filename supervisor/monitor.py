@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import functools
 import math
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,12 @@ def _layout(n: int) -> tuple[tuple[str, int], ...]:
     rec = [(k, n * (2 if pair else 1) * np.dtype(dt).itemsize) for k, dt, pair in _RECORD_FIELDS]
     links = [(k, n * (n if square else 1) * np.dtype(dt).itemsize) for k, dt, square in _LINK_FIELDS]
     return tuple(rec + links)
+
+
+@functools.lru_cache(maxsize=8)
+def _floats(n: int) -> struct.Struct:
+    """q, u and heading joined: 5 n little-endian doubles."""
+    return struct.Struct(f"<{5 * n}d")
 
 
 def _view(raw: bytes, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -178,8 +185,9 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
         if not isinstance(value, bytes) or len(value) != size:
             raise _reject(data, n)
         raw[key] = value
-    # one finiteness test over the three float fields; on failure the field-by-field checks say which
-    if not np.isfinite(np.frombuffer(raw["q"] + raw["u"] + raw["heading"], dtype="<f8")).all():
+    # one finiteness test over the three float fields (no numpy per tick: its call overhead, with the
+    # caches cold between two ticks, is several times this); on failure the field-by-field checks say which
+    if not all(map(math.isfinite, _floats(n).unpack(raw["q"] + raw["u"] + raw["heading"]))):
         raise _reject(data, n)
     tick_s = data.get("tick_s", 0.0)
     return Telemetry(
