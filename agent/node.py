@@ -31,7 +31,7 @@ from licm_swarm import wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
-from licm_swarm.proc import become_supervised_child
+from licm_swarm.proc import become_supervised_child, settle_heap
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
 
@@ -213,6 +213,7 @@ class AgentNode:
                     if a not in live:
                         self.brain.on_membership(a, False)
             # declared last: whoever sees the token also sees the subscribers above
+            settle_heap()
             token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
             try:
                 while not self.stop.wait(0.2):

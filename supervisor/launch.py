@@ -29,7 +29,7 @@ import zenoh
 from licm_swarm import wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
-from licm_swarm.proc import ENV_SUPERVISED
+from licm_swarm.proc import ENV_SUPERVISED, settle_heap
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
@@ -267,6 +267,7 @@ class Supervisor:
     def _record(self, session: zenoh.Session, writer: RunWriter, links: LinkStats, t_up: float) -> tuple[str, dict]:
         """Start the run and record telemetry until the world says it is done."""
         n = self.form.n
+        settle_heap()
         start = wire.encode(wire.CtlMsg(cmd="start"))
         session.put(self.keys.ctl, start)
         last_start = time.monotonic()
@@ -371,7 +372,7 @@ class Supervisor:
                 "world": status.get("world_rejects") or (self.last_telemetry.world_rejects if self.last_telemetry else 0),
                 "agents": self.last_telemetry.agent_rejects if self.last_telemetry else 0,
             },
-            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms")},
+            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc")},
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,

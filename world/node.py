@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from licm_swarm import engine, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
-from licm_swarm.proc import become_supervised_child
+from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
 from licm_swarm.world import physics
 from licm_swarm.world.channel import Broadcast, Channel, LinkConditions, TransmitResult
 from licm_swarm.zsession import Endpoints, open_session
@@ -69,7 +69,7 @@ class _TickDone:
     triggered: np.ndarray
     result: TransmitResult
     cmds: dict
-    given: dict  # receiver -> the broadcasts its rx carried
+    given: dict  # receiver -> (sender, sent tick) of each broadcast its rx carried
     missing: list[int]
     tick_s: float
     uplink_gaps: np.ndarray
@@ -77,14 +77,15 @@ class _TickDone:
     late_broadcasts: np.ndarray
 
 
-def _receipt(given: list[Broadcast], refused: list[int], receiver: int, senders: list, receivers: list, ticks: list) -> None:
-    """Append the deliveries an rx carried to ``receiver``, less the rows it refused."""
+def _receipt(given: tuple, refused: list[int], receiver: int, senders: list, receivers: list, ticks: list) -> None:
+    """Append the deliveries an rx carried to ``receiver`` ((sender, sent tick) per row), less the
+    rows it refused."""
     skip = set(refused) if refused else ()
-    for row, b in enumerate(given):
+    for row, (sender, sent_tick) in enumerate(given):
         if row not in skip:
-            senders.append(b.sender)
+            senders.append(sender)
             receivers.append(receiver)
-            ticks.append(b.tick)
+            ticks.append(sent_tick)
 
 
 def _link_grids(n: int, tick: int, senders: list, receivers: list, ticks: list) -> tuple[np.ndarray, np.ndarray]:
@@ -364,21 +365,24 @@ class World:
         result = self.channel.transmit(tick, broadcasts, self.q, alive, self.scenario.limits.rho_com, loss, delay)
         return uplink_gaps, result, self.channel.due(tick)
 
-    def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, list[Broadcast]]:
+    def _send_ticks(self, tick: int, alive: np.ndarray, bodies: np.ndarray, due: dict[int, list[Broadcast]]) -> dict[int, tuple]:
         """One message per live agent: its pose, what it senses, what the radio delivered.
-        Returns, per receiver, the broadcasts it was given."""
+        Returns, per receiver, the (sender, tick) of each broadcast it was given, in rx order -
+        plain tuples of ints, which the garbage collector stops tracking: 256 ticks of them are
+        kept for late receipts, and tracked objects would make every full collection longer."""
         sensed = self.sensed_obstacles(alive, bodies)
-        given: dict[int, list[Broadcast]] = {}
+        given: dict[int, tuple] = {}
         rows: dict[int, list] = {}  # id(broadcast) -> its wire row, built once for all its receivers
         q = self.q.tolist()
         for i in np.flatnonzero(alive).tolist():
-            items = given[i] = due.get(i, [])
+            items = due.get(i, ())
             poses = []
             for b in items:
                 row = rows.get(id(b))
                 if row is None:
                     row = rows[id(b)] = b.wire_row
                 poses.append(row)
+            given[i] = tuple([(b.sender, b.tick) for b in items])
             self.pub_rx[i].put(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": q[i], "obs": sensed[i], "poses": poses}))
         return given
 
@@ -440,6 +444,12 @@ class World:
     def _run_ticks(self) -> int:
         if not self._wait_for_start():
             return 1
+        settle_heap()  # start-up objects out of the collector's way, before the first tick
+        with GcPauses() as pauses:
+            return self._tick_loop(pauses)
+
+    def _tick_loop(self, gc_pauses: GcPauses) -> int:
+        """The ticks, until the run ends; the garbage collector's pauses go into the final status."""
         self._status("running")
         n = self.form.n
         sc = self.scenario
@@ -529,6 +539,7 @@ class World:
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=tick * lim.dt,
             phase_ms={name: round(x / max(tick, 1) * 1e3, 4) for name, x in zip(("relay", "send", "telemetry", "wait_cmd", "finish"), phase_s)},
+            gc=gc_pauses.summary(),
         )
         # stay until the supervisor has everything and says stop (bounded): our token going away
         # must not race the last telemetry on its way to the supervisor

@@ -23,11 +23,23 @@ def world() -> World:
     return w
 
 
-def given_at_10() -> dict[int, list[Broadcast]]:
+def given_at_10() -> dict[int, tuple]:
     # receiver 0 got 1's broadcast of tick 10 and two of 2's (ticks 7 and 9: a delayed channel);
-    # receiver 1 got 0's of tick 10; receiver 2 got nothing
-    return {0: [Broadcast(1, 10, 11, (0.0, 0.0)), Broadcast(2, 7, 8, (1.0, 1.0)), Broadcast(2, 9, 10, (1.0, 1.5))],
-            1: [Broadcast(0, 10, 11, (2.0, 2.0))], 2: []}
+    # receiver 1 got 0's of tick 10; receiver 2 got nothing - as World._send_ticks returns it
+    w = world()
+    w.pub_rx = [_Capture() for _ in range(3)]
+    due = {0: [Broadcast(1, 10, 11, (0.0, 0.0)), Broadcast(2, 7, 8, (1.0, 1.0)), Broadcast(2, 9, 10, (1.0, 1.5))],
+           1: [Broadcast(0, 10, 11, (2.0, 2.0))]}
+    given = w._send_ticks(10, w.alive, np.array([], dtype=np.int64), due)
+    assert given == {0: ((1, 10), (2, 7), (2, 9)), 1: ((0, 10),), 2: ()}
+    rows = [wire.decode_rx(c.data, i + 1).poses for i, c in enumerate(w.pub_rx)]
+    assert [[(r[0] - 1, r[1]) for r in p] for p in rows] == [list(given[i]) for i in range(3)]  # the same rows, in order
+    return given
+
+
+class _Capture:
+    def put(self, data: bytes) -> None:
+        self.data = data
 
 
 def test_every_delivery_of_an_answered_rx_is_confirmed_with_the_age_of_the_newest():
