@@ -314,8 +314,9 @@ def _list(x: Any, max_length: int) -> list:
     raise _Bad
 
 
-def _head(data: Any, fields: frozenset[str], kind: str) -> None:
-    """The checks every message shares: a map of known fields, schema version 1, its kind."""
+def _head(data: Any, fields: frozenset[str], kind: str) -> tuple[int, int]:
+    """The checks both messages share: a map of known fields, schema version 1, its kind, an
+    agent id and a tick; returns (id, k)."""
     if type(data) is not dict:
         raise Reject("schema", "not a map")
     for key in data:
@@ -326,6 +327,7 @@ def _head(data: Any, fields: frozenset[str], kind: str) -> None:
         raise _Bad
     if data.get("kind", kind) != kind:
         raise _Bad
+    return _int(data["id"], 1, MAX_AGENTS), _int(data["k"], 0, _TICK_MAX)
 
 
 def _own(msg_id: int, agent_from_key: int | None) -> None:
@@ -337,9 +339,7 @@ def decode_rx(payload: bytes, agent_from_key: int | None = None) -> RxView:
     """``decode(payload, RxMsg, agent_from_key)``, by hand: the same accepts, rejects and values."""
     data = unpack(payload)
     try:
-        _head(data, _RX_FIELDS, "rx")
-        msg_id = _int(data["id"], 1, MAX_AGENTS)
-        k = _int(data["k"], 0, _TICK_MAX)
+        msg_id, k = _head(data, _RX_FIELDS, "rx")
         q = _vec2(data["q"])
         obs = [_vec2(o) for o in _list(data.get("obs", []), _MAX_OBS)]
         poses = []
@@ -358,9 +358,7 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
     """``decode(payload, CmdMsg, agent_from_key)``, by hand: the same accepts, rejects and values."""
     data = unpack(payload)
     try:
-        _head(data, _CMD_FIELDS, "cmd")
-        msg_id = _int(data["id"], 1, MAX_AGENTS)
-        k = _int(data["k"], 0, _TICK_MAX)
+        msg_id, k = _head(data, _CMD_FIELDS, "cmd")
         u = _vec2(data["u"])
         srm, trig = data.get("srm", False), data.get("trig", False)
         if type(srm) is not bool or type(trig) is not bool:
