@@ -122,7 +122,9 @@ def test_frozen_follower_hits_the_deadline_then_catches_up(run_cli, tmp_path):
 
 def test_killed_agent_restarts_and_rejoins(run_cli, tmp_path):
     out = tmp_path / "restart"
-    code, text = up(run_cli, out, "--shape", "hexagon", "--kill", "1@150", "--restart-after", "50")
+    # at a fixed 100 Hz the restarted process (about 0.5 s to start) is up long before the run
+    # arrives, however fast lockstep ticks would go
+    code, text = up(run_cli, out, "--shape", "hexagon", "--kill", "1@150", "--restart-after", "50", "--clock", "realtime", "--rate", "100")
     assert code == 0, text
     m = metrics(out)
     assert [e["tick"] for e in events(out, "restart")] == [200]

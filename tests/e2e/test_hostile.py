@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -41,7 +42,14 @@ def garbage_payloads(run_id: str, n: int) -> list[tuple[str, bytes]]:
                     (f"{p}/agent/{i}/cmd", msgpack.packb(spoof)), (f"{p}/agent/{i}/pose", msgpack.packb(pose)),
                     (f"{p}/world/rx/{i}", msgpack.packb(rx))]
     out.append((f"{p}/telemetry", msgpack.packb({"v": 1, "kind": "telemetry", "k": 5, "n": n, "leader": 0, "q": b"\x00" * 3})))
-    return out
+    # round robin over the keys: every receiver gets garbage within the first few dozen puts,
+    # however short the run (a lockstep hexagon lasts about a second)
+    by_key: dict[str, list[bytes]] = {}
+    for key, payload in out:
+        by_key.setdefault(key, []).append(payload)
+    rounds = itertools.zip_longest(*by_key.values())
+    keys_in_order = list(by_key)
+    return [(keys_in_order[j], payload) for row in rounds for j, payload in enumerate(row) if payload is not None]
 
 
 def test_garbage_on_every_key_changes_nothing_and_is_counted(start, tmp_path):

@@ -186,7 +186,7 @@ def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, k
     probe = "import socket, sys; socket.create_connection((sys.argv[1], %d), 2).close()" % PORT
     assert wait_for(lambda: lan.python(world_ns, probe.replace("sys.argv[1]", "'127.0.0.1'")).returncode == 0, timeout=30), world.log()
     other = agent_hosts[0]
-    assert lan.python(other, probe.replace("sys.argv[1]", f"'{lan.addr[world_ns]}'")).returncode == 0
+    assert wait_for(lambda: lan.python(other, probe.replace("sys.argv[1]", f"'{lan.addr[world_ns]}'")).returncode == 0, timeout=10)
     refused = lan.python(other, probe.replace("sys.argv[1]", "'127.0.0.1'"))
     assert refused.returncode != 0 and "ConnectionRefused" in refused.stderr, "an agent host shares the world's loopback"
 
