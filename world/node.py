@@ -7,9 +7,11 @@ One message round per tick ``k`` (both clocks):
 2. publish ``rx(k)`` to every live agent: its true pose, the obstacles it senses and the
    broadcasts due at tick ``k``;
 3. collect the agents' ``cmd(k)``; a missing command is held from the previous tick (zero-order
-   hold, up to ``clock.hold_limit`` ticks); each command carries the agent's broadcast for tick
-   ``k + 1`` - the pose the command leads to, computed with the world's own integration function;
-4. publish telemetry for tick ``k`` and integrate ``q[k+1] = q[k] + dt sat(u[k])``.
+   hold, up to ``clock.hold_limit`` ticks); each command is the receipt of ``rx(k)`` and carries
+   the agent's broadcast for tick ``k + 1`` - the pose the command leads to, computed with the
+   world's own integration function;
+4. integrate ``q[k+1] = q[k] + dt sat(u[k])``; the telemetry of tick ``k`` (poses, commands, the
+   receipts per link) is built and published during tick ``k + 1``, while the agents compute.
 
 Tick 0 starts with ``state(0)`` -> ``pose(0)`` for the first broadcasts.  With the ideal channel
 this is exactly the paper's synchronous model (and ``licm-swarm sim``): the broadcast made for
