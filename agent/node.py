@@ -133,7 +133,7 @@ class AgentBrain:
         fresh = {j: v[2] for j, v in self.table.items() if v[0] >= oldest}
         nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours if j in fresh]
         others = [fresh[j] for j in sorted(fresh)]
-        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, list(self.obs), others)
+        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, self.obs, others)
 
 
 class AgentNode:

@@ -11,6 +11,8 @@ from licm_swarm.world.channel import Broadcast
 from licm_swarm.world.node import World
 from licm_swarm.zsession import Endpoints
 
+from .test_agent_node import _Sample
+
 
 def cmd(agent: int, k: int, refused=(), next_=(1, 0.0, 0.0, 0.0)) -> wire.CmdView:
     payload = wire.encode_raw({"v": 1, "kind": "cmd", "id": agent, "k": k, "u": [0.0, 0.0], "refused": list(refused), "next": list(next_)})
@@ -78,16 +80,6 @@ def test_a_late_command_confirms_its_rx_as_delivered_late():
     w.inbox.late_cmds = [cmd(3, 2)]
     late_delivered, late_broadcasts = w._take_late_commands({10: given_at_10()})
     assert not late_delivered.any() and late_broadcasts.tolist() == [0, 0, 1]
-
-
-class _Sample:
-    def __init__(self, key: str, payload: bytes) -> None:
-        self.key_expr = key
-        self.payload = self
-        self._payload = payload
-
-    def to_bytes(self) -> bytes:
-        return self._payload
 
 
 def test_an_answer_after_the_wait_is_late_not_lost():
