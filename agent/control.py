@@ -13,16 +13,30 @@ length ``dt``; forces are commands before saturation.
 Equations (paper numbering): attraction (5), repulsion (7) summed over sources (14), the stress
 response (9), the consensus formation term (12), the leader's command (13, 15) and the
 follower's command (16).
+
+Two laws share these terms (``LawParams.law``):
+
+- ``"paper"``: the paper's equations literally, one saturation of the summed command;
+- ``"licm"`` (default): the same terms with three departures that keep the formation in shape on
+  the way (each measured in the README): the leader's goal term is bounded to ``leader_speed``
+  *before* its neighbour term ``kappa c_N`` is added, so the leader really waits for its
+  neighbours and the followers keep spare speed; followers add the mean velocity of their
+  neighbours, estimated from consecutive received broadcasts (velocity feed-forward, the classic
+  remedy for the lag of proportional consensus behind a moving leader); and the leader heads for
+  the nearest point of the target clear of every sensed obstacle or body by ``rho_m``
+  (:func:`clear_goal`), so a wreck on the target does not leave the survivors chattering.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 FloatArray = np.ndarray
+
+LAWS = ("licm", "paper")
 
 
 @dataclass(frozen=True)
@@ -49,6 +63,9 @@ class LawParams:
     srm_stall_window: int = 20
     srm_stall_distance: float = 0.05
     srm_stall_goal_force: float = 0.05
+    law: str = "licm"
+    leader_speed: float = 0.06
+    velocity_window: int = 2
 
     def __post_init__(self) -> None:
         for name in ("epsilon", "gamma", "rho_m", "rho_a", "v_max"):
@@ -63,10 +80,19 @@ class LawParams:
             raise ValueError("srm_window, srm_hold and srm_stall_window must be >= 1")
         if not (self.srm_stall_distance >= 0 and self.srm_stall_goal_force >= 0):
             raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
+        if self.law not in LAWS:
+            raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
+        if not self.leader_speed > 0 or self.velocity_window < 1:
+            raise ValueError("leader_speed must be > 0 and velocity_window >= 1")
+
+    @property
+    def feedforward(self) -> bool:
+        """Whether followers add their neighbours' estimated velocity (the ``licm`` law)."""
+        return self.law == "licm"
 
     @classmethod
     def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here
-        g, s = scenario.gains, scenario.srm
+        g, s, c = scenario.gains, scenario.srm, scenario.control
         return cls(
             epsilon=g.epsilon,
             gamma=g.gamma,
@@ -85,6 +111,9 @@ class LawParams:
             srm_stall_window=s.stall_window,
             srm_stall_distance=s.stall_distance,
             srm_stall_goal_force=s.stall_goal_force,
+            law=c.law,
+            leader_speed=c.leader_speed,
+            velocity_window=c.velocity_window,
         )
 
 
@@ -159,6 +188,69 @@ def repulsion(n: int, owner: np.ndarray, q_self: FloatArray, q_source: FloatArra
     rho_safe = np.where(active, rho, 1.0)
     magnitude = np.where(active, k_r * (1.0 / rho_safe - 1.0 / action_range) / (rho_safe * rho_safe), 0.0)
     return scatter_sum(n, owner, away * (magnitude / rho_safe)[:, None])
+
+
+def clear_goal(target: tuple[float, float], sources: list, clearance: float) -> tuple[float, float]:
+    """The point nearest to ``target`` at least ``clearance`` from every source (plain floats).
+
+    ``sources`` are ``(x, y)`` points (obstacles, bodies of dead agents).  Only sources closer than
+    ``2 * clearance`` to the target can matter; when none is closer than ``clearance`` the target
+    itself is returned.  Otherwise the answer lies on the boundary of the union of the disks of
+    radius ``clearance``: either the radial projection of the target onto one circle or a crossing
+    of two circles; the nearest such point outside every disk wins (ties: the first in source
+    order).  A source exactly on the target pushes the goal towards -x.  If the disks enclose the
+    target completely, the target is returned (nothing better exists within reach).
+    """
+    tx, ty = target
+    near = []
+    for sx, sy in sources:
+        d = _norm(tx - sx, ty - sy)
+        if d < 2.0 * clearance:
+            near.append((sx, sy, d))
+    if not any(d < clearance for _, _, d in near):
+        return (tx, ty)
+    candidates = []
+    for sx, sy, d in near:
+        if d > 0.0:
+            candidates.append((sx + clearance * (tx - sx) / d, sy + clearance * (ty - sy) / d))
+        else:
+            candidates.append((sx - clearance, sy))
+    for a in range(len(near)):
+        ax, ay, _ = near[a]
+        for b in range(a + 1, len(near)):
+            bx, by, _ = near[b]
+            d = _norm(bx - ax, by - ay)
+            if 0.0 < d < 2.0 * clearance:
+                half = math.sqrt(clearance * clearance - (d / 2.0) * (d / 2.0))
+                mx, my = (ax + bx) / 2.0, (ay + by) / 2.0
+                px, py = -(by - ay) / d, (bx - ax) / d
+                candidates.append((mx + half * px, my + half * py))
+                candidates.append((mx - half * px, my - half * py))
+    best, best_d = (tx, ty), math.inf
+    for cx, cy in candidates:
+        if all(_norm(cx - sx, cy - sy) >= clearance * (1.0 - 1e-12) for sx, sy, _ in near):
+            d = _norm(cx - tx, cy - ty)
+            if d < best_d:
+                best, best_d = (cx, cy), d
+    return best
+
+
+def velocity_estimate(history: list[tuple[int, float, float]], window: int, dt: float) -> tuple[float, float] | None:
+    """A neighbour's velocity from its received broadcasts, ``(q(t1) - q(t0)) / ((t1 - t0) dt)``.
+
+    ``history`` holds ``(tick, x, y)`` of the received broadcasts of one sender in ascending tick
+    order; ``t1`` is the newest, ``t0`` the oldest with ``t1 - window <= t0 < t1``.  None when no
+    such pair exists (a single broadcast, or a gap longer than the window): under loss and delay
+    the estimate degrades as honestly as the poses it comes from.
+    """
+    if len(history) < 2:
+        return None
+    t1, x1, y1 = history[-1]
+    for t0, x0, y0 in history:
+        if t1 - window <= t0 < t1:
+            span = (t1 - t0) * dt
+            return ((x1 - x0) / span, (y1 - y0) / span)
+    return None
 
 
 @dataclass(frozen=True)
@@ -278,7 +370,9 @@ class ControlInputs:
     nbr_owner, nbr_q, nbr_offset_diff : consensus neighbours, rows ordered by (owner, id):
         (E,) batch index, (E, 2) received q_j, (E, 2) d_j - d_i.
     agent_owner, agent_q : (P,), (P, 2) received poses of other agents (collision avoidance).
-    obs_owner, obs_q : (M,), (M, 2) sensed obstacles.
+    obs_owner, obs_q : (M,), (M, 2) sensed obstacles (and bodies of dead agents).
+    vel_owner, vel : (V,), (V, 2) velocity estimates of consensus neighbours (the ``licm`` law's
+        feed-forward), rows ordered by (owner, id); neighbours without an estimate have no row.
     """
 
     q: FloatArray
@@ -291,6 +385,8 @@ class ControlInputs:
     agent_q: FloatArray
     obs_owner: np.ndarray
     obs_q: FloatArray
+    vel_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    vel: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
 @dataclass(frozen=True)
@@ -304,15 +400,22 @@ class ControlOutputs:
     srm_active: np.ndarray
     goal: FloatArray
     repulsive: FloatArray
+    target: tuple[float, float] = (math.nan, math.nan)  # the point the leader heads for
 
 
 def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> ControlOutputs:
     """LICM commands for a batch of agents: eq. (15) for the leader, eq. (16) for followers.
 
-    leader:   ``u_N = gamma (q_t - q_N) + kappa c_N + mu f_N + Gamma``
-    follower: ``u_i = epsilon c_i + mu f_i + Gamma``
+    ``paper`` law, literally:
+        leader:   ``u_N = sat(gamma (q_t - q_N) + kappa c_N + mu f_N + Gamma)``
+        follower: ``u_i = sat(epsilon c_i + mu f_i + Gamma)``
+    ``licm`` law (default):
+        leader:   ``u_N = sat(sat_{leader_speed}(gamma (g - q_N)) + kappa c_N + mu f_N + Gamma)``
+        follower: ``u_i = sat(epsilon c_i + mean_j v_j + mu f_i + Gamma)``
     with ``f`` the repulsion from obstacles (range ``rho_m``) and other agents (range ``rho_a``),
-    then saturated to ``v_max``.
+    ``sat`` the saturation to ``v_max``, ``v_j`` a neighbour's velocity estimated from its
+    received broadcasts and ``g`` the target moved clear of the leader's sensed obstacles
+    (:func:`clear_goal`).  The batch must hold at most one leader.
     """
     q = inputs.q
     n = len(q)
@@ -323,11 +426,21 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
         n, inputs.agent_owner, q[inputs.agent_owner], inputs.agent_q, params.rho_a, params.k_r
     )
     leader = inputs.is_leader[:, None]
-    goal = np.where(leader, attraction(q, inputs.target, params.gamma) + params.kappa * c, params.epsilon * c)
+    tx, ty = (float(v) for v in inputs.target)
+    if params.law == "paper":
+        goal = np.where(leader, attraction(q, inputs.target, params.gamma) + params.kappa * c, params.epsilon * c)
+    else:
+        lead = np.flatnonzero(inputs.is_leader)
+        if len(lead):
+            tx, ty = clear_goal((tx, ty), inputs.obs_q[inputs.obs_owner == lead[0]].tolist(), params.rho_m)
+        pull = saturate(attraction(q, np.array([tx, ty]), params.gamma), params.leader_speed)
+        count = np.bincount(inputs.vel_owner, minlength=n).astype(float)
+        mean_v = scatter_sum(n, inputs.vel_owner, inputs.vel) / np.where(count > 0, count, 1.0)[:, None]
+        goal = np.where(leader, pull + params.kappa * c, params.epsilon * c + mean_v)
     repulsive = params.mu * f
     gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
     u = saturate(goal + repulsive + gamma, params.v_max)
-    return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive)
+    return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive, (tx, ty))
 
 
 def _row_sums(rows_x: list[float], rows_y: list[float]) -> tuple[float, float]:
@@ -403,6 +516,7 @@ class OneCommand:
     srm_active: bool
     goal: tuple[float, float]
     repulsive: tuple[float, float]
+    target: tuple[float, float] = (math.nan, math.nan)
 
 
 def one_agent_command(
@@ -414,11 +528,13 @@ def one_agent_command(
     agents: list,
     state: SrmOne,
     p: LawParams,
+    velocities: list | None = None,
 ) -> OneCommand:
     """:func:`licm_commands` for one agent, in plain floats: what an agent process computes.
 
     ``nbr`` holds ``(x_j, y_j, dx_j - dx_i, dy_j - dy_i)`` per consensus neighbour, ``obstacles``
-    and ``agents`` hold ``(x, y)`` rows, each in the batch path's row order.  At one agent numpy's
+    and ``agents`` hold ``(x, y)`` rows, ``velocities`` the ``(vx, vy)`` estimates of the
+    neighbours that have one (``licm`` law), each in the batch path's row order.  At one agent numpy's
     per-call overhead is ten times the arithmetic.  Every operation below is the batch path's, in
     the same order, on IEEE doubles (+, -, *, / and sqrt are correctly rounded in both), so the
     results are bit-identical to the batch path's row - a unit test checks this on random inputs.
@@ -434,11 +550,24 @@ def one_agent_command(
     fox, foy = _repulsion_one(qx, qy, obstacles, p.rho_m, p.k_r)
     fax, fay = _repulsion_one(qx, qy, agents, p.rho_a, p.k_r)
     fx, fy = fox + fax, foy + fay
-    if is_leader:
-        tx, ty = target
-        gx, gy = p.gamma * (tx - qx) + p.kappa * cx, p.gamma * (ty - qy) + p.kappa * cy
+    tx, ty = target
+    if p.law == "paper":
+        if is_leader:
+            gx, gy = p.gamma * (tx - qx) + p.kappa * cx, p.gamma * (ty - qy) + p.kappa * cy
+        else:
+            gx, gy = p.epsilon * cx, p.epsilon * cy
+    elif is_leader:
+        tx, ty = clear_goal((tx, ty), obstacles, p.rho_m)
+        px, py = saturate_one(p.gamma * (tx - qx), p.gamma * (ty - qy), p.leader_speed)
+        gx, gy = px + p.kappa * cx, py + p.kappa * cy
     else:
-        gx, gy = p.epsilon * cx, p.epsilon * cy
+        vxs, vys = [], []
+        for vx, vy in velocities or []:
+            vxs.append(vx)
+            vys.append(vy)
+        mvx, mvy = _row_sums(vxs, vys)
+        count = float(len(vxs)) if vxs else 1.0
+        gx, gy = p.epsilon * cx + mvx / count, p.epsilon * cy + mvy / count
     rx, ry = p.mu * fx, p.mu * fy
     # stress response, eq. (9)
     triggered = False
@@ -468,7 +597,7 @@ def one_agent_command(
     else:
         gamx = gamy = 0.0
     u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
-    return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry))
+    return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry), (tx, ty))
 
 
 def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) -> ControlOutputs:
@@ -477,7 +606,7 @@ def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) ->
     tx, ty = inputs.target.tolist()
     q = inputs.q[0].tolist()
     one = one_agent_command((q[0], q[1]), bool(inputs.is_leader[0]), (tx, ty), nbr, inputs.obs_q.tolist(), inputs.agent_q.tolist(),
-                            SrmOne.of(state), p)
+                            SrmOne.of(state), p, inputs.vel.tolist())
     new_state = one.srm.batch() if p.srm_enabled else state
     return ControlOutputs(np.array([one.u]), new_state, np.array([one.triggered]), np.array([one.srm_active]),
-                          np.array([one.goal]), np.array([one.repulsive]))
+                          np.array([one.goal]), np.array([one.repulsive]), one.target)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import zenoh
 
 from licm_swarm import wire
-from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command
+from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child, settle_heap
@@ -45,6 +45,7 @@ class AgentInputs(NamedTuple):
     nbr: list[tuple[float, float, float, float]]  # (x_j, y_j, dx_j - dx_i, dy_j - dy_i)
     obstacles: list[tuple[float, float]]
     agents: list[tuple[float, float]]
+    velocities: list[tuple[float, float]]  # estimated velocity of the consensus neighbours that have one
 
 
 class AgentBrain:
@@ -66,6 +67,9 @@ class AgentBrain:
         self.failover = scenario.agents.failover
         self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
         self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
+        # consensus neighbour -> its received broadcasts (tick, x, y), ascending, within the velocity window
+        self.history: dict[int, list[tuple[int, float, float]]] = {}
+        self.window = self.params.velocity_window if self.params.feedforward else 0
         self.srm = SrmOne()
         self.tick = -1
         self.answered = -1  # last tick this agent sent a command for
@@ -89,6 +93,7 @@ class AgentBrain:
             (self.dead.discard if up else self.dead.add)(j)
             if not up:
                 self.table.pop(j, None)  # its messages stopped: drop it now, not after stale_after
+                self.history.pop(j, None)
 
     def on_state(self, msg: wire.StateMsg) -> dict | None:
         """Tick 0 only: remember the first pose and return the first pose broadcast."""
@@ -118,7 +123,10 @@ class AgentBrain:
                 continue
             if j not in table or table[j][0] <= k:
                 table[j] = (k, seq, (x, y))
-        out = one_agent_command(*self.inputs(), self.srm, self.params)
+            if self.window and j in self.offset_diff:
+                self._remember(j, k, x, y)
+        inputs = self.inputs()
+        out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities)
         self.srm = out.srm
         ux, uy = out.u
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
@@ -127,13 +135,35 @@ class AgentBrain:
                 "srm": out.srm_active, "trig": out.triggered, "refused": refused, "rej": int(sum(self.rejects.values())),
                 "next": [self.seq, after[0], after[1], time.time()]}
 
+    def _remember(self, j: int, k: int, x: float, y: float) -> None:
+        """Keep neighbour j's broadcast of tick k in its history (ascending, one per tick, only
+        what the velocity window can still use)."""
+        h = self.history.setdefault(j, [])
+        at = len(h)
+        while at and h[at - 1][0] > k:
+            at -= 1
+        if at and h[at - 1][0] == k:
+            h[at - 1] = (k, x, y)
+        else:
+            h.insert(at, (k, x, y))
+        newest = h[-1][0]
+        while h[0][0] < newest - self.window:
+            del h[0]
+
     def inputs(self) -> AgentInputs:
         """What this agent knows now; rows ordered by sender id, as the batch path orders them."""
         oldest = self.tick - self.stale_after
         fresh = {j: v[2] for j, v in self.table.items() if v[0] >= oldest}
         nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours if j in fresh]
         others = [fresh[j] for j in sorted(fresh)]
-        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, self.obs, others)
+        velocities = []
+        if self.window:
+            for j in self.neighbours:
+                if j in fresh and j in self.history:
+                    v = velocity_estimate(self.history[j], self.window, self.dt)
+                    if v is not None:
+                        velocities.append(v)
+        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, self.obs, others, velocities)
 
 
 class AgentNode:

@@ -116,17 +116,39 @@ class EnvironmentConfig(_Section):
     target: Point = Field(description="The leader's target q_t.")
 
 
-class GainsConfig(_Section):
-    """Control gains (the paper gives none; defaults are the design brief's measured set)."""
+# Gains the paper leaves open, per law: what each law was tuned with (README, "The control law").
+# A scenario that does not set them gets its law's values (see Scenario._law_defaults).
+LAW_GAINS: dict[str, dict[str, float]] = {"licm": {"epsilon": 0.4, "kappa": 0.4}, "paper": {"epsilon": 0.2, "kappa": 0.05}}
 
-    epsilon: float = Field(0.2, gt=0, le=10, description="Follower consensus gain (eq. 12, 16).")
+
+class ControlConfig(_Section):
+    """Which control law the agents run, and the parameters of the default law's departures."""
+
+    law: Literal["licm", "paper"] = Field(
+        "licm",
+        description="'licm' (default: bounded leader goal, neighbour-velocity feed-forward, goal clear of bodies) "
+        "or 'paper' (eq. 13/15/16 literally, one saturation of the summed command).",
+    )
+    leader_speed: float = Field(
+        0.06, gt=0, le=1e3, description="licm: bound on the leader's goal term, below v_max so followers keep spare speed."
+    )
+    velocity_window: int = Field(
+        2, ge=1, le=1000, description="licm: a neighbour's velocity is estimated over at most this many ticks of its broadcasts."
+    )
+
+
+class GainsConfig(_Section):
+    """Control gains (the paper gives none; epsilon and kappa default per law, see LAW_GAINS)."""
+
+    epsilon: float = Field(0.4, gt=0, le=10, description="Follower consensus gain (eq. 12, 16); default 0.4 (licm), 0.2 (paper).")
     gamma: float = Field(0.1, gt=0, le=10, description="Leader attraction gain toward the target (eq. 5, 13).")
     kappa: float = Field(
-        0.05,
+        0.4,
         ge=0,
         le=10,
-        description="Leader coupling to its neighbours (eq. 13). Below epsilon so that a formation member that "
-        "cannot reach its slot (e.g. next to a dead body) slows the leader without holding it off the target.",
+        description="Leader coupling to its neighbours (eq. 13); default 0.4 (licm: added after the goal term is "
+        "bounded, so the leader waits), 0.05 (paper: below epsilon, so that a member that cannot reach its slot "
+        "slows the leader without holding it off the target).",
     )
     mu: float = Field(0.02, ge=0, le=10, description="Weight of the repulsive force (eq. 15, 16).")
     k_r: float = Field(1.0, ge=0, le=100, description="Repulsion gain (eq. 7).")
@@ -256,6 +278,7 @@ class Scenario(_Section):
     seed: int = Field(0, ge=0, description="Seed of every random draw (channel, generated starts).")
     agents: AgentsConfig
     environment: EnvironmentConfig
+    control: ControlConfig = ControlConfig()
     gains: GainsConfig = GainsConfig()
     srm: SrmConfig = SrmConfig()
     limits: LimitsConfig = LimitsConfig()
@@ -264,6 +287,19 @@ class Scenario(_Section):
     clock: ClockConfig = ClockConfig()
     zenoh: ZenohConfig = ZenohConfig()
     faults: list[FaultConfig] = Field(default_factory=list, description="Fault schedule ([[faults]] tables).")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _law_defaults(cls, data: Any) -> Any:
+        """Gains a scenario leaves unset take its law's values (resolved here, so scenario.json has them)."""
+        if not isinstance(data, dict):
+            return data
+        control = data.get("control") or {}
+        law = control.get("law", "licm") if isinstance(control, dict) else "licm"
+        gains = data.get("gains", {})
+        if law in LAW_GAINS and isinstance(gains, dict):
+            data = {**data, "gains": {**LAW_GAINS[law], **gains}}
+        return data
 
     @model_validator(mode="after")
     def _check_ids(self) -> Scenario:

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
+from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, clear_goal, licm_commands
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.world import physics
@@ -31,6 +31,40 @@ def _sorted_pairs(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return i[order], j[order]
 
 
+class VelocityHistory:
+    """What the ideal channel delivered on each graph edge over the last ticks, for the ``licm``
+    law's velocity estimates: the engine's copy of an agent's per-sender broadcast history
+    (:func:`licm_swarm.agent.control.velocity_estimate`), one row per directed edge."""
+
+    def __init__(self, form: Formation, window: int) -> None:
+        self.window = window
+        self.q: list[np.ndarray] = []  # poses of the last window + 1 ticks, oldest first
+        self.delivered: list[np.ndarray] = []  # (E,) per tick: edge e carried j's pose to i
+        self.edges = len(form.edge_i)
+
+    def push(self, q: np.ndarray, delivered: np.ndarray) -> None:
+        self.q.append(q)
+        self.delivered.append(delivered)
+        if len(self.q) > self.window + 1:
+            del self.q[0], self.delivered[0]
+
+    def estimates(self, rows: np.ndarray, ej: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """For the consensus rows delivered at the newest tick (edge indices ``rows``, senders
+        ``ej``): which have an estimate, and the estimates ``(q_j(t1) - q_j(t0)) / ((t1 - t0) dt)``
+        with ``t0`` the oldest delivery within the window."""
+        k = len(self.q) - 1
+        t0 = np.full(len(rows), -1, dtype=np.int64)
+        for t in range(k - 1, -1, -1):  # newest to oldest: the last hit is the oldest delivery
+            t0 = np.where(self.delivered[t][rows], t, t0)
+        has = t0 >= 0
+        if not has.any():
+            return has, np.zeros((0, 2))
+        q1 = self.q[k][ej[has]]
+        q0 = np.stack([self.q[t][j] for t, j in zip(t0[has].tolist(), ej[has].tolist())])
+        span = (k - t0[has]) * dt
+        return has, (q1 - q0) / span[:, None]
+
+
 def ideal_inputs(
     form: Formation,
     q: np.ndarray,
@@ -40,13 +74,24 @@ def ideal_inputs(
     sensing_range: float,
     params: LawParams,
     obstacle_tree: cKDTree | None,
+    history: VelocityHistory | None = None,
+    dt: float = 1.0,
 ) -> ControlInputs:
-    """Control inputs of all N agents at one tick under the ideal channel."""
+    """Control inputs of all N agents at one tick under the ideal channel.
+
+    With ``history`` (the ``licm`` law) this tick's deliveries are pushed onto it and the
+    neighbours' velocity estimates are added, as an agent process estimates them."""
     n = form.n
     # consensus: graph edges whose ends are both alive and within radio range
     ei, ej = form.edge_i, form.edge_j
     keep = alive[ei] & alive[ej] & physics.within_range(q[ei], q[ej], rho_com)
+    rows = np.flatnonzero(keep)
     ei, ej = ei[keep], ej[keep]
+    vel_owner, vel = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+    if history is not None:
+        history.push(q, keep)
+        has, vel = history.estimates(rows, ej, dt)
+        vel_owner = ei[has]
     # collision avoidance: every other live agent within rho_a (and within radio range)
     if n > 1:
         pairs = cKDTree(q).query_pairs(min(params.rho_a, rho_com) * _QUERY_SLACK, output_type="ndarray")
@@ -78,6 +123,8 @@ def ideal_inputs(
         agent_q=q[aj],
         obs_owner=oi,
         obs_q=form.obstacles[oj],
+        vel_owner=vel_owner,
+        vel=vel,
     )
 
 
@@ -121,11 +168,13 @@ class Engine:
         self.alive = np.ones(self.form.n, dtype=bool)
         self.srm = SrmState.initial(self.form.n)
         self.tick = 0
+        self.history = VelocityHistory(self.form, self.params.velocity_window) if self.params.feedforward else None
 
     def step(self) -> TickRecord:
         lim = self.scenario.limits
         inputs = ideal_inputs(
-            self.form, self.q, self.alive, self.form.leader, lim.rho_com, lim.sensing_range, self.params, self.obstacle_tree
+            self.form, self.q, self.alive, self.form.leader, lim.rho_com, lim.sensing_range, self.params, self.obstacle_tree,
+            self.history, lim.dt,
         )
         out = licm_commands(inputs, self.srm, self.params)
         u = np.where(self.alive[:, None], out.u, 0.0)
@@ -139,7 +188,8 @@ class Engine:
     def done(self) -> str | None:
         """Why the run should stop now, or None."""
         stop = self.scenario.stop
-        if stop_reached(self.q, self.form, self.form.leader, self.alive, stop.arrival_tolerance, stop.formation_tolerance):
+        goal = leader_goal(self.scenario, self.form, self.q, self.alive, self.form.leader)
+        if stop_reached(self.q, self.form, self.form.leader, self.alive, stop.arrival_tolerance, stop.formation_tolerance, goal):
             return "arrived"
         if self.tick >= stop.k_max:
             return "k_max"
@@ -152,11 +202,26 @@ class Engine:
         )
 
 
+def leader_goal(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: int) -> np.ndarray:
+    """The point the leader heads for at this tick, worked out from the truth as the leader works
+    it out from what it senses: the target (``paper`` law), or the target moved clear by ``rho_m``
+    of the obstacles and dead bodies within the leader's sensing range (``licm`` law; see
+    :func:`licm_swarm.agent.control.clear_goal`).  The world's and the supervisor's stop rule."""
+    if scenario.control.law == "paper":
+        return form.target
+    bodies = q[~alive]
+    sources = np.concatenate([form.obstacles, bodies]) if len(bodies) else form.obstacles
+    sensed = sources[physics.within_range(sources, q[leader][None, :], scenario.limits.sensing_range)] if len(sources) else sources
+    return np.array(clear_goal((float(form.target[0]), float(form.target[1])), sensed.tolist(), scenario.gains.rho_m))
+
+
 def stop_reached(
-    q: np.ndarray, form: Formation, leader: int, alive: np.ndarray, arrival_tolerance: float, formation_tolerance: float
+    q: np.ndarray, form: Formation, leader: int, alive: np.ndarray, arrival_tolerance: float, formation_tolerance: float,
+    goal: np.ndarray | None = None,
 ) -> bool:
-    """Arrived and settled: the leader within tolerance of the target and the formation formed."""
-    if not physics.arrived(q[leader], form.target, arrival_tolerance):
+    """Arrived and settled: the leader within tolerance of its goal (default: the target) and the
+    formation of the live agents within tolerance."""
+    if not physics.arrived(q[leader], form.target if goal is None else goal, arrival_tolerance):
         return False
     errors = physics.formation_errors(q, form.offsets, leader, alive)
     return bool(np.nanmax(errors) <= formation_tolerance) if np.any(alive) else True

@@ -72,14 +72,18 @@ def test_agent_replies_validate_against_the_wire_models(triangle):
     assert (cmd2.k, cmd2.next[0]) == (1, 3)
 
 
-def test_agent_command_is_the_control_law_for_what_it_received(triangle):
-    # the leader (agent 3) with no deliveries: pure attraction toward the target (14, 14),
-    # saturated to v_max along the direction from its start (-6, -2.6)
+@pytest.mark.parametrize("law", ["licm", "paper"])
+def test_agent_command_is_the_control_law_for_what_it_received(law):
+    # the leader (agent 3) with no deliveries: pure attraction toward the target (14, 14) along
+    # the direction from its start (-6, -2.6), saturated to v_max (paper) or bounded to the
+    # leader speed (licm: the goal term is bounded before anything else is added)
+    triangle = resolve(shape="triangle", overrides=[f"control.law={law}"])
     brain = AgentBrain(triangle, 3)
     brain.on_state(state(brain, 0))
     cmd = roundtrip(brain.on_rx(rx(brain, 0)), wire.CmdMsg, 3)
     d = np.array([14.0, 14.0]) - np.array([-6.0, -2.6])
-    np.testing.assert_allclose(cmd.u, triangle.limits.v_max * d / np.linalg.norm(d), rtol=1e-12)
+    speed = triangle.limits.v_max if law == "paper" else triangle.control.leader_speed
+    np.testing.assert_allclose(cmd.u, speed * d / np.linalg.norm(d), rtol=1e-12)
     # and its next broadcast is one tick of motion at that speed
     np.testing.assert_allclose(cmd.next[1:3], np.array([-6.0, -2.6]) + triangle.limits.dt * np.array(cmd.u), rtol=1e-12)
 

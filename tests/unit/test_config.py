@@ -313,7 +313,7 @@ def test_overrides_reach_the_scenario():
         ],
     )
     # kappa is its own gain now (default 0.05), not tied to epsilon
-    assert s.gains.epsilon == 0.3 and s.gains.kappa == 0.05
+    assert s.gains.epsilon == 0.3 and s.gains.kappa == 0.4  # the licm law's kappa
     assert s.srm.enabled is False
     assert tuple(s.environment.target) == (10.0, 12.5)
     assert s.stop.k_max == 123 and s.limits.v_max == 0.25 and s.name == "custom"

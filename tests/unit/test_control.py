@@ -31,7 +31,8 @@ I64 = np.int64
 
 
 def params(**kw) -> LawParams:
-    base = dict(epsilon=0.1, gamma=0.05, kappa=0.1, mu=0.02, k_r=1.0, rho_m=1.0, rho_a=0.6, v_max=0.1)
+    # the paper's law by default: the hand values below are its equations; the licm law's own tests say so
+    base = dict(epsilon=0.1, gamma=0.05, kappa=0.1, mu=0.02, k_r=1.0, rho_m=1.0, rho_a=0.6, v_max=0.1, law="paper")
     base.update(kw)
     return LawParams(**base)
 
@@ -45,8 +46,8 @@ def idx(values) -> np.ndarray:
     return np.asarray(values, dtype=I64).reshape(-1)
 
 
-def inputs(q, is_leader, target, nbr=(), agents=(), obs=()) -> ControlInputs:
-    """Build ControlInputs from lists of (owner, q_j, d_j - d_i) / (owner, q_j) / (owner, q_obs)."""
+def inputs(q, is_leader, target, nbr=(), agents=(), obs=(), vel=()) -> ControlInputs:
+    """Build ControlInputs from lists of (owner, q_j, d_j - d_i) / (owner, q_j) / (owner, q_obs) / (owner, v_j)."""
     return ControlInputs(
         q=arr(q),
         is_leader=np.asarray(is_leader, dtype=bool),
@@ -58,6 +59,8 @@ def inputs(q, is_leader, target, nbr=(), agents=(), obs=()) -> ControlInputs:
         agent_q=arr([r[1] for r in agents]),
         obs_owner=idx([r[0] for r in obs]),
         obs_q=arr([r[1] for r in obs]),
+        vel_owner=idx([r[0] for r in vel]),
+        vel=arr([r[1] for r in vel]),
     )
 
 
@@ -302,11 +305,14 @@ def test_law_params_rejects_bad_values(bad):
 def test_law_params_from_scenario_kappa_is_its_own_gain():
     from licm_swarm.scenarios import resolve
 
-    # kappa defaults to 0.05 whatever epsilon is (no longer "default epsilon")
+    # kappa defaults to its law's value whatever epsilon is (no longer "default epsilon")
     s = resolve(shape="triangle", overrides=["gains.epsilon=0.3", "srm.window=5", "limits.v_max=0.2"])
     p = LawParams.from_scenario(s)
-    assert p.epsilon == 0.3 and p.kappa == 0.05
+    assert p.epsilon == 0.3 and p.kappa == 0.4 and p.law == "licm"
     assert p.srm_window == 5 and p.v_max == 0.2
+    s = resolve(shape="triangle", overrides=["control.law=paper", "gains.epsilon=0.3"])
+    p = LawParams.from_scenario(s)
+    assert p.epsilon == 0.3 and p.kappa == 0.05 and p.law == "paper"
     s = resolve(shape="triangle", overrides=["gains.kappa=0.07"])
     assert LawParams.from_scenario(s).kappa == 0.07
     s = resolve(shape="triangle", overrides=["gains.kappa=0"])
@@ -686,7 +692,7 @@ def _random_tick(rng: np.random.Generator, b: int, n_obs: int = 6):
     obstacles = rng.uniform(-2.5, 2.5, size=(n_obs, 2))
     offsets = rng.uniform(-3.0, 3.0, size=(b, 2))
     offsets[-1] = 0.0
-    nbr, agents, obs = [], [], []
+    nbr, agents, obs, vel = [], [], [], []
     for i in range(b):
         for j in range(b):
             if j == i:
@@ -698,15 +704,23 @@ def _random_tick(rng: np.random.Generator, b: int, n_obs: int = 6):
         for m in range(n_obs):
             if rng.random() < 0.5:
                 obs.append((i, obstacles[m]))
+        for row in nbr:
+            if row[0] == i and rng.random() < 0.7:  # a neighbour with a velocity estimate
+                vel.append((i, rng.normal(0, 0.1, 2)))
     is_leader = np.zeros(b, dtype=bool)
-    is_leader[rng.integers(0, b)] = True
-    return inputs(q, is_leader, rng.uniform(-5, 5, 2), nbr=nbr, agents=agents, obs=obs)
+    leader = int(rng.integers(0, b))
+    is_leader[leader] = True
+    target = rng.uniform(-5, 5, 2)
+    if rng.random() < 0.5:  # an obstacle (a wreck) on or next to the target: the goal moves
+        obs.append((leader, target + rng.normal(0, 0.3, 2)))
+        obs.sort(key=lambda r: r[0])
+    return inputs(q, is_leader, target, nbr=nbr, agents=agents, obs=obs, vel=vel)
 
 
 def _single(inp: ControlInputs, b: int) -> ControlInputs:
     """Agent b's own view: its rows only, in the same order, owner renumbered to 0."""
     sel = lambda owner: np.flatnonzero(owner == b)  # noqa: E731
-    n_, a_, o_ = sel(inp.nbr_owner), sel(inp.agent_owner), sel(inp.obs_owner)
+    n_, a_, o_, v_ = sel(inp.nbr_owner), sel(inp.agent_owner), sel(inp.obs_owner), sel(inp.vel_owner)
     return ControlInputs(
         q=inp.q[b : b + 1].copy(),
         is_leader=inp.is_leader[b : b + 1].copy(),
@@ -718,6 +732,8 @@ def _single(inp: ControlInputs, b: int) -> ControlInputs:
         agent_q=inp.agent_q[a_].copy(),
         obs_owner=np.zeros(len(o_), dtype=I64),
         obs_q=inp.obs_q[o_].copy(),
+        vel_owner=np.zeros(len(v_), dtype=I64),
+        vel=inp.vel[v_].copy(),
     )
 
 
@@ -726,8 +742,9 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
+@pytest.mark.parametrize("law", ["paper", "licm"])
 @pytest.mark.parametrize("seed", range(6))
-def test_batch_equals_single_agent_bit_for_bit(seed):
+def test_batch_equals_single_agent_bit_for_bit(seed, law):
     rng = np.random.default_rng(seed)
     b = int(rng.integers(2, 9))
     # even seeds: the stall detector does the triggering (any motion is "no progress", force
@@ -738,6 +755,7 @@ def test_batch_equals_single_agent_bit_for_bit(seed):
         epsilon=0.3, gamma=0.07, kappa=0.13, mu=0.11, k_r=1.3, rho_m=1.1, rho_a=0.7, v_max=0.37,
         srm_force_ratio=0.01 if stall_seed else 0.95, srm_window=1 + (seed // 2) % 2, srm_hold=3, srm_magnitude=0.4,
         srm_stall_window=2 + seed % 3, srm_stall_distance=10.0 if stall_seed else 0.05, srm_stall_goal_force=0.05,
+        law=law, leader_speed=0.05 + 0.01 * seed,
     )
     batch_state = SrmState(
         rng.integers(0, 3, size=b).astype(I64),
@@ -756,6 +774,8 @@ def test_batch_equals_single_agent_bit_for_bit(seed):
             one = licm_commands(_single(inp, i), single_states[i], p)
             for name in ("u", "goal", "repulsive", "triggered", "srm_active"):
                 assert _same_bits(getattr(out, name)[i : i + 1], getattr(one, name)), (name, i)
+            if inp.is_leader[i]:
+                assert out.target == one.target
             for name in ("stuck", "hold", "direction", "anchor", "age", "repelled"):
                 assert _same_bits(getattr(out.srm, name)[i : i + 1], getattr(one.srm, name)), (name, i)
             single_states[i] = one.srm
@@ -777,6 +797,7 @@ def test_batch_equals_single_with_agents_without_rows():
     keep = lambda owner: owner != 2  # noqa: E731
     inp = ControlInputs(
         q=inp.q, is_leader=inp.is_leader, target=inp.target,
+        vel_owner=inp.vel_owner[keep(inp.vel_owner)], vel=inp.vel[keep(inp.vel_owner)],
         nbr_owner=inp.nbr_owner[keep(inp.nbr_owner)], nbr_q=inp.nbr_q[keep(inp.nbr_owner)],
         nbr_offset_diff=inp.nbr_offset_diff[keep(inp.nbr_owner)],
         agent_owner=inp.agent_owner[keep(inp.agent_owner)], agent_q=inp.agent_q[keep(inp.agent_owner)],
