@@ -508,7 +508,8 @@ class World:
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
-            elif engine.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance):
+            elif engine.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance,
+                                     engine.leader_goal(sc, self.form, self.q, alive, leader)):
                 reason = "arrived"
             elif tick >= sc.stop.k_max:
                 reason = "k_max"
