@@ -197,6 +197,11 @@ class StopConfig(_Section):
     formation_tolerance: float = Field(
         0.05, gt=0, description="Stop once arrived and the formation error is below this."
     )
+    transit_from: int = Field(
+        60, ge=0, le=10_000_000,
+        description="First tick of the transit window (to the last tick) of transit_formation_error_max/rms: "
+        "after the formation has formed from its start.",
+    )
 
 
 class ChannelConfig(_Section):

@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
+from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
 from licm_swarm.world import physics
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
@@ -348,6 +349,8 @@ class RunWriter:
         self.min_obstacle = math.inf
         self.min_agent = math.inf
         self.arrival_tick: int | None = None
+        self._figures: list[TickFigures] = []  # per written batch, for the metrics and trajectory.npz
+        self._goal = self.form.target.copy()  # the leader's goal in effect at the last written tick
         self.closed = False
 
     @property
@@ -401,10 +404,17 @@ class RunWriter:
         for r, kind, i, j, dist in contacts.new:
             other = {"obstacle": j + 1} if kind == "obstacle" else {"other": j + 1}
             events.append((r, 1, self._event_line("collision", ticks[r], walls[r], {"agent": i + 1, "with_": kind, "distance": dist, **other})))
+        figures = tick_figures(self.scenario, self.form, batch.q, batch.alive, batch.leader)
+        goal = self._goal
+        for r in range(len(ticks)):
+            if not np.array_equal(figures.goal[r], goal):
+                events.append((r, 2, self._event_line("goal_moved", ticks[r], walls[r], {
+                    "goal": figures.goal[r].tolist(), "from": goal.tolist(), "target": self.form.target.tolist(),
+                    "reason": "target within rho_m of a sensed obstacle or body" if not np.array_equal(figures.goal[r], self.form.target) else "clear again"})))
+                goal = figures.goal[r]
         arrival = None
         if self.arrival_tick is None:
-            rows_b = np.arange(len(ticks))
-            there = physics.norm2(batch.q[rows_b, batch.leader] - self.form.target) <= self.scenario.stop.arrival_tolerance
+            there = figures.leader_distance <= self.scenario.stop.arrival_tolerance
             if there.any():
                 r = int(np.argmax(there))
                 arrival = ticks[r]
@@ -415,6 +425,8 @@ class RunWriter:
         # either the batch pending or the batch written
         self._pending, self._queued = [], []
         self._chunks.append(batch)
+        self._figures.append(figures)
+        self._goal = goal
         self.srm_triggers += batch.triggered.sum(axis=0)
         self.collisions += len(contacts.new)
         self.min_obstacle = min(self.min_obstacle, contacts.min_obstacle)
@@ -455,6 +467,7 @@ class RunWriter:
             self.flush()
         t = self._written()
         n = self.form.n
+        fig = TickFigures.concat(self._figures, n)
         return {
             "tick": t.tick if t else np.zeros(0, dtype=np.int64),
             "q": t.q if t else np.zeros((0, n, 2)),
@@ -466,6 +479,10 @@ class RunWriter:
             "obstacles": self.form.obstacles,
             "target": self.form.target,
             "offsets": self.form.offsets,
+            "formation_error": fig.formation_error,
+            "leader_distance": fig.leader_distance,
+            "goal": fig.goal,
+            "apf_active": fig.apf_active,
         }
 
     def metrics(self, complete: bool, reason: str) -> dict[str, Any]:
@@ -473,6 +490,8 @@ class RunWriter:
         if self._pending:
             self.flush()
         t = self._written()
+        fig = TickFigures.concat(self._figures, self.form.n)
+        self._figures = [fig]
         if t is not None:
             q, leader, alive = t.q[-1], int(t.leader[-1]), t.alive[-1]
             err = physics.formation_errors(q, self.form.offsets, leader, alive)
@@ -487,16 +506,26 @@ class RunWriter:
                 "path_length": {str(i + 1): float(v) for i, v in enumerate(steps.sum(axis=0))},
                 "leader": leader + 1,
                 "alive": [int(i) + 1 for i in np.flatnonzero(alive)],
+                "goal": fig.goal[-1].tolist(),
+                "final_goal_distance": float(fig.leader_distance[-1]),
             }
+            stop = self.scenario.stop
+            # the stop rule, as the engine and the world apply it: leader at its goal, formation formed
+            arrived = bool(fig.leader_distance[-1] <= stop.arrival_tolerance
+                           and (not len(live_err) or float(np.max(live_err)) <= stop.formation_tolerance))
+            ticks = t.tick
         else:
             final = {"ticks": 0, "final_target_distance": None, "formation_error_max": None, "formation_error_rms": None, "path_length": {}}
+            arrived, ticks = False, np.zeros(0, dtype=np.int64)
         return {
             "complete": complete,
             "reason": reason,
             "mode": self.mode,
-            "arrived": bool(final["final_target_distance"] is not None and final["final_target_distance"] <= self.scenario.stop.arrival_tolerance),
+            "arrived": arrived,
             "arrival_tick": self.arrival_tick,
             **final,
+            **transit(self.scenario, ticks, fig),
+            "apf_active_agent_ticks": int(fig.apf_active.sum()),
             "min_obstacle_clearance": _finite(self.min_obstacle),
             "min_agent_separation": _finite(self.min_agent),
             "collision_limits": {"agent_obstacle": lim.agent_radius + lim.obstacle_radius, "agent_agent": 2 * lim.agent_radius},
