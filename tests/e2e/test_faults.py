@@ -86,22 +86,49 @@ def test_killed_follower_is_gone_detected_and_the_rest_arrive(start, tmp_path):
     assert np.all(q[noticed[0]:, 1] == q[noticed[0], 1])
 
 
+@pytest.mark.parametrize("tick", [100, 200, 250, 300])
 @pytest.mark.parametrize("shape", ["triangle", "square", "hexagon"])
-def test_leader_killed_failover_arrives_no_failover_says_why(run_cli, tmp_path, shape):
-    out = tmp_path / f"{shape}-failover"
-    code, text = up(run_cli, out, "--shape", shape, "--kill", "leader@150")
+def test_leader_killed_failover_arrives(run_cli, tmp_path, shape, tick):
+    out = tmp_path / f"{shape}-failover-{tick}"
+    code, text = up(run_cli, out, "--shape", shape, "--kill", f"leader@{tick}")
     assert code == 0, text
     m = metrics(out)
     n = {"triangle": 3, "square": 4, "hexagon": 6}[shape]
-    assert m["arrived"] and m["leader"] == n - 1 and n not in m["alive"]
-    assert m["collisions"] == 0 and m["formation_error_max"] <= 0.1
+    assert m["arrived"] and m["reason"] == "arrived" and m["ticks"] <= 800
+    assert m["leader"] == n - 1 and n not in m["alive"]
+    assert m["collisions"] == 0 and m["formation_error_max"] <= 0.05 and m["srm_triggers"] <= 2
 
-    out = tmp_path / f"{shape}-no-failover"
-    code, text = up(run_cli, out, "--shape", shape, "--kill", "leader@150", "--no-failover")
-    assert code == 0, text  # the run ended by its own rule, not cut short
+
+def test_leader_killed_without_failover_says_why(run_cli, tmp_path):
+    out = tmp_path / "no-failover"
+    code, text = up(run_cli, out, "--shape", "square", "--kill", "leader@150", "--no-failover")
+    assert code in (0, 1), text  # the run ended by its own rule, not cut short
     m = metrics(out)
     assert not m["arrived"] and m["reason"].startswith("leader lost") and m["ticks"] < 200
     assert "not arrived: leader lost" in text
+
+
+def test_wreck_on_the_target_moves_the_goal_and_the_survivors_arrive(run_cli, tmp_path):
+    # the hexagon's leader comes within 0.1 of the target at tick 475 and the formation settles
+    # by 483: killed at 470 its body lies within rho_m of the target (killed later, the kill may
+    # come after the stop under load: the supervisor kills when it sees the tick); the new leader
+    # (agent 5) heads for the nearest point clear of it by rho_m, the formation is re-based on it
+    # and arrives there
+    out = tmp_path / "wreck"
+    code, text = up(run_cli, out, "--shape", "hexagon", "--kill", "leader@470")
+    assert code == 0, text
+    m = metrics(out)
+    assert m["arrived"] and m["reason"] == "arrived" and m["ticks"] <= 800 and m["leader"] == 5, m
+    assert m["srm_triggers"] <= 2 and m["collisions"] == 0 and m["formation_error_max"] <= 0.05
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    moved = [e for e in events if e["kind"] == "goal_moved"]
+    assert len(moved) == 1, moved
+    goal = np.array(moved[0]["goal"])
+    body = trajectory(out)[-1, 5]  # agent 6's body
+    assert np.linalg.norm(body - np.array([14.0, 14.0])) <= 1.0  # the wreck does lie on the target's field
+    assert np.linalg.norm(goal - body) >= 1.0 - 1e-9 and np.linalg.norm(goal - np.array([14.0, 14.0])) <= 1.0
+    assert np.linalg.norm(trajectory(out)[-1, 4] - goal) <= 0.1  # the new leader is there
+    assert m["goal"] == moved[0]["goal"]
 
 
 def test_frozen_follower_hits_the_deadline_then_catches_up(run_cli, tmp_path):

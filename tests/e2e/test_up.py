@@ -53,6 +53,18 @@ def test_up_paper_shape_matches_sim_with_real_processes(shape, start, tmp_path, 
     q_up, q_sim = trajectory(out), trajectory(sim_runs / shape)
     assert q_up.shape == q_sim.shape
     assert np.max(np.abs(q_up - q_sim)) <= 1e-9
+    # the transit figures are the same for both, and they hold the formation on the way
+    m_sim = json.loads((sim_runs / shape / "metrics.json").read_text())
+    for key in ("transit_window", "apf_active_agent_ticks", "arrival_tick", "goal"):
+        assert m[key] == m_sim[key], key
+    for key in ("transit_formation_error_max", "transit_formation_error_rms"):
+        assert abs(m[key] - m_sim[key]) <= 1e-9, key
+    assert m["transit_formation_error_max"] <= 0.3 and m["transit_formation_error_rms"] <= 0.2
+    with np.load(out / "trajectory.npz") as z_up, np.load(sim_runs / shape / "trajectory.npz") as z_sim:
+        for key in ("formation_error", "leader_distance", "goal"):
+            assert z_up[key].shape == z_sim[key].shape == (len(q_up),) + z_sim[key].shape[1:], key
+            assert np.max(np.abs(z_up[key] - z_sim[key])) <= 1e-9, key
+        np.testing.assert_array_equal(z_up["apf_active"], z_sim["apf_active"])
     links = (out / "links.csv").read_text().splitlines()
     assert links[0].startswith("sender,receiver") and len(links) == 1 + n * (n - 1)
 
