@@ -648,6 +648,13 @@ def plot_errors(run: _Run, path: Path) -> Path:
     ax1.plot(t, err_rms, color="C2", lw=1.2, label="rms over agents")
     ax1.axhline(run.scenario.stop.formation_tolerance, color="0.4", ls=":", lw=1.0,
                 label=f"formation tolerance {run.scenario.stop.formation_tolerance:g}")
+    start = run.scenario.stop.transit_from
+    inside = t >= start
+    if inside.any() and np.isfinite(err_max[inside]).any():
+        # the transit window of metrics.json's transit_formation_error_max: what the final error hides
+        worst = float(np.nanmax(err_max[inside]))
+        ax1.axvline(start, color="0.55", lw=0.9, ls="--", label=f"transit from k={start}")
+        ax1.axhline(worst, color="C3", lw=1.0, ls="--", label=f"transit max {worst:.3g}")
     ax1.set_ylabel("formation error")
     ax2.plot(t, dist, color=LEADER_COLOR, lw=1.4, label="leader to target")
     ax2.axhline(tol, color="0.4", ls=":", lw=1.0, label=f"arrival tolerance {tol:g}")
