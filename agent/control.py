@@ -82,13 +82,13 @@ class LawParams:
             raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
         if self.law not in LAWS:
             raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
-        if not self.leader_speed > 0 or self.velocity_window < 1:
-            raise ValueError("leader_speed must be > 0 and velocity_window >= 1")
+        if not self.leader_speed > 0 or self.velocity_window < 0:
+            raise ValueError("leader_speed must be > 0 and velocity_window >= 0")
 
     @property
     def feedforward(self) -> bool:
-        """Whether followers add their neighbours' estimated velocity (the ``licm`` law)."""
-        return self.law == "licm"
+        """Whether followers add their neighbours' estimated velocity (the ``licm`` law; a window of 0 turns it off)."""
+        return self.law == "licm" and self.velocity_window > 0
 
     @classmethod
     def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here

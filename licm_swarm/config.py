@@ -133,7 +133,8 @@ class ControlConfig(_Section):
         0.06, gt=0, le=1e3, description="licm: bound on the leader's goal term, below v_max so followers keep spare speed."
     )
     velocity_window: int = Field(
-        2, ge=1, le=1000, description="licm: a neighbour's velocity is estimated over at most this many ticks of its broadcasts."
+        2, ge=0, le=1000,
+        description="licm: a neighbour's velocity is estimated over at most this many ticks of its broadcasts (0: no feed-forward).",
     )
 
 
