@@ -87,18 +87,50 @@ def apf_active(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.nda
     return out
 
 
+def apf_active_batch(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """(B, N) :func:`apf_active` of B ticks; one set of array operations when the batch is small."""
+    b, n = alive.shape
+    m = len(form.obstacles)
+    if b * n * (m + n) > 2_000_000:
+        return np.stack([apf_active(scenario, form, q[r], alive[r]) for r in range(b)]) if b else np.zeros((0, n), dtype=bool)
+    lim, gains = scenario.limits, scenario.gains
+    reach_obs = min(gains.rho_m, lim.sensing_range)
+    reach_agent = min(gains.rho_a, lim.rho_com)
+    d = physics.norm2(q[:, :, None, :] - q[:, None, :, :])  # (B, N, N)
+    near = (d > 0.0) & (d <= reach_agent) & alive[:, None, :]
+    body = (d > 0.0) & (d <= reach_obs) & ~alive[:, None, :]  # dead bodies are obstacles (rho_m)
+    active = (near | body).any(axis=2)
+    if m:
+        d = physics.norm2(q[:, :, None, :] - form.obstacles[None, None, :, :])  # (B, N, M)
+        active |= ((d > 0.0) & (d <= reach_obs)).any(axis=2)
+    return active & alive
+
+
+def goals(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: np.ndarray) -> np.ndarray:
+    """(B, 2) the leader's goal in effect at each of B ticks (:func:`licm_swarm.engine.leader_goal`)."""
+    goal = np.repeat(form.target[None, :], len(q), axis=0)
+    if scenario.control.law == "paper" or not len(q):
+        return goal
+    # the goal can only move where a source lies within 2 rho_m of the target: a static obstacle
+    # (then every tick is worked out) or a body (the ticks with a dead agent)
+    static = len(form.obstacles) and bool((physics.norm2(form.obstacles - form.target) < 2.0 * scenario.gains.rho_m).any())
+    rows = range(len(q)) if static else np.flatnonzero((~alive).any(axis=1)).tolist()
+    for r in rows:
+        goal[r] = engine.leader_goal(scenario, form, q[r], alive[r], int(leader[r]))
+    return goal
+
+
 def tick_figures(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: np.ndarray) -> TickFigures:
     """The figures of B ticks: ``q`` (B, N, 2), ``alive`` (B, N), ``leader`` (B,) 0-based."""
     err = formation_errors(q, form.offsets, leader, alive)
     live = alive.sum(axis=1)
     with np.errstate(invalid="ignore"):
-        err_max = np.where(live > 0, np.nanmax(np.where(alive, err, -np.inf), axis=1), np.nan)
+        err_max = np.where(live > 0, np.max(np.where(alive, err, -np.inf), axis=1), np.nan)
     sq = np.where(alive, err, 0.0) ** 2
-    goal = np.stack([engine.leader_goal(scenario, form, q[r], alive[r], int(leader[r])) for r in range(len(q))]) if len(q) else np.zeros((0, 2))
+    goal = goals(scenario, form, q, alive, leader)
     rows = np.arange(len(q))
     distance = physics.norm2(q[rows, leader] - goal)
-    apf = np.stack([apf_active(scenario, form, q[r], alive[r]) for r in range(len(q))]) if len(q) else np.zeros((0, form.n), dtype=bool)
-    return TickFigures(err_max, sq.sum(axis=1), live.astype(np.int64), goal, distance, apf)
+    return TickFigures(err_max, sq.sum(axis=1), live.astype(np.int64), goal, distance, apf_active_batch(scenario, form, q, alive))
 
 
 def transit(scenario: Scenario, ticks: np.ndarray, figures: TickFigures) -> dict[str, object]:
