@@ -74,6 +74,7 @@ class AgentBrain:
         self.tick = -1
         self.answered = -1  # last tick this agent sent a command for
         self.dt = scenario.limits.dt
+        self.k_max = scenario.stop.k_max  # the world never sends a tick at or past it
         self.q: tuple[float, float] = (0.0, 0.0)
         self.obs: list[tuple[float, float]] = []
         self.seq = 0
@@ -97,6 +98,9 @@ class AgentBrain:
 
     def on_state(self, msg: wire.StateMsg) -> dict | None:
         """Tick 0 only: remember the first pose and return the first pose broadcast."""
+        if msg.k != 0:
+            self.rejects["wrong_tick"] += 1  # the world sends state for tick 0 only
+            return None
         if msg.k <= self.tick or self.answered >= 0:
             self.rejects["old_tick"] += 1
             return None
@@ -108,6 +112,9 @@ class AgentBrain:
     def on_rx(self, msg: wire.RxMsg | wire.RxView) -> dict | None:
         """One tick: own pose, sensed obstacles and deliveries in; the command out, carrying the
         pose broadcast for the next tick (the pose this command leads to)."""
+        if msg.k >= self.k_max:
+            self.rejects["wrong_tick"] += 1  # past the run's end: one such message must not silence the agent
+            return None
         if msg.k <= self.answered:
             self.rejects["old_tick"] += 1
             return None
@@ -132,7 +139,7 @@ class AgentBrain:
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
         return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [ux, uy],
-                "srm": out.srm_active, "trig": out.triggered, "refused": refused, "rej": int(sum(self.rejects.values())),
+                "srm": out.srm_active, "trig": out.triggered, "refused": refused, "rej": dict(self.rejects),
                 "next": [self.seq, after[0], after[1], time.time()]}
 
     def _remember(self, j: int, k: int, x: float, y: float) -> None:
@@ -178,8 +185,15 @@ class AgentNode:
         self.world_seen = False
         self.state_key = self.keys.state(agent_id)
         self.rx_key = self.keys.rx(agent_id)
+        # Zenoh calls back from several threads: one brain at a time (its counters, its neighbour
+        # table, the membership that prunes it)
+        self.lock = threading.Lock()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self._sample(sample)
+
+    def _sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         brain = self.brain
         try:
@@ -200,15 +214,20 @@ class AgentNode:
         try:
             msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
         except wire.Reject as rej:
-            self.brain.rejects[rej.reason] += 1
+            with self.lock:
+                self.brain.rejects[rej.reason] += 1
             return
         if msg.cmd == "stop":
             self.stop.set()
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
-        agent = self.keys.parse_alive_agent(str(sample.key_expr))
-        if agent is not None:
-            self.brain.on_membership(agent, sample.kind == zenoh.SampleKind.PUT)
+        agent = self.keys.parse_alive_agent(str(sample.key_expr), self.brain.form.n)
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self.lock:
+            if agent is not None:
+                self.brain.on_membership(agent, up)
+            elif up:  # a token of no agent of this run (0, N + 1, "x", ...): counted when it appears
+                self.brain.rejects["bad_key"] += 1
 
     def _on_world_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:

@@ -17,7 +17,7 @@ import re
 from typing import Annotated, Any, Literal, NamedTuple
 
 import msgpack
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr, ValidationError
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 1 << 20  # 1 MiB: no legitimate message comes near it
@@ -93,20 +93,32 @@ class Keys:
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/**"
 
-    def parse_agent_key(self, key: str) -> tuple[int, str] | None:
-        """``licm/<run>/agent/<id>/<kind>`` -> (id, kind); ``None`` for anything else."""
+    def parse_agent_key(self, key: str, n: int | None = None) -> tuple[int, str] | None:
+        """``licm/<run>/agent/<id>/<kind>`` -> (id, kind); ``None`` for anything else, and with
+        ``n`` (the run's agent count) for an id that is not in 1..n: no key of this run."""
         head = f"{self.prefix}/agent/"
         if not key.startswith(head):
             return None
         rest = key[len(head) :].split("/")
-        if len(rest) != 2 or not AGENT_ID_PATTERN.fullmatch(rest[0]):
+        if len(rest) != 2:
             return None
-        return int(rest[0]), rest[1]
+        agent = parse_agent_id(rest[0], n)
+        return None if agent is None else (agent, rest[1])
 
-    def parse_alive_agent(self, key: str) -> int | None:
+    def parse_alive_agent(self, key: str, n: int | None = None) -> int | None:
+        """``licm/<run>/alive/agent/<id>`` -> id; ``None`` for anything else (with ``n``: an id not in 1..n)."""
         head = f"{self.prefix}/alive/agent/"
-        tail = key[len(head) :] if key.startswith(head) else ""
-        return int(tail) if AGENT_ID_PATTERN.fullmatch(tail) else None
+        return parse_agent_id(key[len(head) :], n) if key.startswith(head) else None
+
+
+def parse_agent_id(text: str, n: int | None = None) -> int | None:
+    """A key's agent id chunk -> the id, or ``None``: ASCII digits without a leading zero, in
+    1..MAX_AGENTS, and with ``n`` in 1..n.  Every handler that indexes an array by an id from the
+    network goes through this bound (an id valid for the schema is not yet an agent of the run)."""
+    if not AGENT_ID_PATTERN.fullmatch(text):
+        return None
+    agent = int(text)
+    return agent if agent <= (MAX_AGENTS if n is None else min(n, MAX_AGENTS)) else None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -117,6 +129,25 @@ AgentId = Annotated[StrictInt, Field(ge=1, le=MAX_AGENTS)]
 Tick = Annotated[StrictInt, Field(ge=0, le=1 << 62)]
 Count = Annotated[StrictInt, Field(ge=0, le=1 << 62)]
 Vec2 = tuple[Finite, Finite]
+MAX_REASONS = 16
+RejectReason = Annotated[StrictStr, Field(max_length=32)]
+
+# why a process drops a payload (the counters of metrics.json -> rejected; docs/protocol.md)
+REJECT_REASONS = {
+    "oversized": "larger than MAX_PAYLOAD",
+    "undecodable": "not msgpack",
+    "schema": "not the message its key carries (fields, types, bounds, finiteness)",
+    "non_finite": "telemetry: NaN or inf in a pose, command or heading",
+    "id_mismatch": "the id in the message is not the id in its key",
+    "bad_key": "a key (or liveliness token) that is not one of the run's: unknown role, an id not in 1..N",
+    "bad_id": "an agent id in a message's fields that is not in 1..N",
+    "wrong_tick": "a tick nothing was expected for (future, past the run, or long gone)",
+    "duplicate": "a second message for a tick (or event) already answered",
+    "not_expected": "world: an answer from an agent that was not asked (dead, or not yet up at that tick)",
+    "bad_seq": "world: a broadcast sequence number that went backwards or jumped more than the ticks allow",
+    "old_tick": "a message for a tick already answered (agent) or recorded (supervisor)",
+    "bad_delivery": "agent: a delivered row from itself, from an unknown sender or from the future",
+}
 
 
 class _Msg(BaseModel):
@@ -169,7 +200,8 @@ class CmdMsg(_Msg):
     # rows of rx(k)'s poses this agent refused; the others it received (the command of tick k is the
     # receipt of rx(k): the receiver's side of the loss accounting)
     refused: list[Count] = Field(default_factory=list, max_length=MAX_AGENTS)
-    rej: Count = 0  # messages this agent rejected so far
+    # payloads this agent rejected so far, by reason (see REJECT_REASONS)
+    rej: dict[RejectReason, Count] = Field(default_factory=dict, max_length=MAX_REASONS)
     # the pose broadcast for tick k + 1 as [seq, x, y, send time]: the agent's own pose after this
     # command, q[k] + dt sat(u[k]) - the world's integration, computed by the same function
     next: tuple[Count, Finite, Finite, Finite] | None = None
@@ -188,7 +220,7 @@ class StatusMsg(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="allow")
     v: Literal[1]
-    kind: Literal["waiting", "running", "done", "error", "agent_down", "agent_up"]
+    kind: Literal["waiting", "running", "done", "error", "agent_down", "agent_up", "fault_start", "fault_end"]
     reason: str = Field("", max_length=500)
     ticks: Count = 0
 
@@ -270,7 +302,7 @@ class CmdView(NamedTuple):
     srm: bool
     trig: bool
     refused: list[int]
-    rej: int
+    rej: dict[str, int]
     next: tuple[int, float, float, float] | None
 
 
@@ -364,7 +396,13 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         if type(srm) is not bool or type(trig) is not bool:
             raise _Bad
         refused = [_int(row, 0, _TICK_MAX) for row in _list(data.get("refused", []), MAX_AGENTS)]
-        rej = _int(data.get("rej", 0), 0, _TICK_MAX)
+        rej = data.get("rej", {})
+        if type(rej) is not dict or len(rej) > MAX_REASONS:
+            raise _Bad
+        for reason, count in rej.items():
+            if type(reason) is not str or len(reason) > 32:
+                raise _Bad
+            _int(count, 0, _TICK_MAX)
         nxt = data.get("next")
         if nxt is not None:
             if type(nxt) is not list or len(nxt) != 4:

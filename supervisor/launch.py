@@ -31,7 +31,7 @@ from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.proc import ENV_SUPERVISED, settle_heap
 from licm_swarm.supervisor.faults import ProcessFaults
-from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
+from licm_swarm.supervisor.monitor import Intake, LinkStats, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, free_port, open_session
@@ -140,7 +140,7 @@ class Supervisor:
         self.children: list[Child] = []
         self.agents: dict[int, Child] = {}
         self.watch = Watch()
-        self.rejects = 0
+        self.intake = Intake(self.keys, self.form.n, scenario.stop.k_max, scenario.faults)  # checks and counts what comes in
         self.last_telemetry = None
         self.first_tick_s: float | None = None
         self.hub = ""
@@ -289,13 +289,8 @@ class Supervisor:
                         last_start = time.monotonic()
                     continue
                 if kind == "telemetry":
-                    try:
-                        tel = decode_telemetry(payload, n)
-                    except wire.Reject:
-                        self.rejects += 1
-                        continue
-                    if writer.last_tick is not None and tel.record.tick <= writer.last_tick:
-                        self.rejects += 1  # duplicate or forged old tick
+                    tel = self.intake.telemetry(payload)
+                    if tel is None:
                         continue
                     if self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
@@ -310,10 +305,8 @@ class Supervisor:
                     if final_tick is not None and tel.record.tick >= final_tick:
                         break
                 elif kind == "status":
-                    try:
-                        msg = wire.decode(payload, wire.StatusMsg)
-                    except wire.Reject:
-                        self.rejects += 1
+                    msg = self.intake.status(payload)
+                    if msg is None:
                         continue
                     extra = msg.model_extra or {}
                     if msg.kind == "done":
@@ -325,9 +318,11 @@ class Supervisor:
                         raise RunAborted(f"world: {msg.reason}")
                     elif msg.kind in ("agent_down", "agent_up"):
                         self._detected(msg.kind, "world", extra)
+                    elif msg.kind in ("fault_start", "fault_end"):
+                        writer.event(msg.kind, extra["tick"], **self.intake.fault_fields(msg))
                 elif kind == "token":
                     event = json.loads(payload)
-                    agent = self.keys.parse_alive_agent(event["key"])
+                    agent = self.intake.token(event["key"], event["up"])
                     if agent is not None:
                         self._detected("agent_up" if event["up"] else "agent_down", "supervisor", {"agent": agent, "wall": event["wall"]})
                     elif event["key"] == self.keys.alive_world and not event["up"] and world_gone_at is None:
@@ -368,11 +363,12 @@ class Supervisor:
             **links.totals(in_flight),
             "links": links.per_link(in_flight),
             "rejected": {
-                "supervisor": self.rejects,
-                "world": status.get("world_rejects") or (self.last_telemetry.world_rejects if self.last_telemetry else 0),
-                "agents": self.last_telemetry.agent_rejects if self.last_telemetry else 0,
+                "supervisor": dict(self.intake.rejects),
+                "world": counts_by_reason(status.get("world_rejects")),
+                "agents": {str(a): counts_by_reason((status.get("agent_rejects") or {}).get(str(a)))
+                           for a in range(1, n + 1)} if isinstance(status.get("agent_rejects"), dict) else {},
             },
-            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc")},
+            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc", "clipped")},
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,

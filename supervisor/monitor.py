@@ -20,6 +20,7 @@ import csv
 import functools
 import math
 import struct
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -174,10 +175,10 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
     if not isinstance(data, dict) or data.get("v") != wire.SCHEMA_VERSION or data.get("kind") != "telemetry":
         raise wire.Reject("schema", "not telemetry")
     k, leader = data.get("k"), data.get("leader")
-    if data.get("n") != n or type(k) is not int or k < 0 or type(leader) is not int or not 0 <= leader < n:
+    if data.get("n") != n or type(k) is not int or not 0 <= k <= 1 << 62 or type(leader) is not int or not 0 <= leader < n:
         raise wire.Reject("schema", "telemetry header")
     late = data.get("late", [])
-    if not isinstance(late, list) or not all(type(a) is int for a in late):
+    if not isinstance(late, list) or len(late) > n or not all(type(a) is int and 1 <= a <= n for a in late):
         raise wire.Reject("schema", "telemetry late")
     raw = {}
     for key, size in _layout(n):
@@ -353,3 +354,115 @@ class LinkStats:
             **self.log(),
             sent=self.sent, dropped=self.dropped, delivered_total=self.delivered, late_total=self.late, uplink_lost=self.uplink_lost,
         )
+
+
+def counts_by_reason(value: Any) -> dict[str, int]:
+    """A reject-count map from the network (``{reason: count}``), keeping only well-formed entries."""
+    if not isinstance(value, dict):
+        return {}
+    return {k: v for k, v in value.items() if type(k) is str and len(k) <= 32 and type(v) is int and 0 <= v <= 1 << 62}
+
+
+class Intake:
+    """What the supervisor takes from the network, checked against the run (not only the schema),
+    with every refusal counted by reason in :attr:`rejects` (``metrics.json`` -> ``rejected`` ->
+    ``supervisor``):
+
+    - telemetry: valid (:func:`decode_telemetry`) and for a tick after the last one recorded
+      (``old_tick`` otherwise), at most ``TELEMETRY_GAP`` ticks ahead and not past ``k_max``
+      (``wrong_tick``): the world sends every tick in order, so a forged tick far ahead cannot
+      make the real ones look old (should the real stream itself jump further - its messages
+      lost - ``RESYNC`` consecutive ticks beyond the window are taken as the stream);
+    - status: a ``done`` for a tick before the last recorded one is ``old_tick``, past ``k_max``
+      ``wrong_tick``; an ``error`` once the run has ticks is ``wrong_tick`` (the world only reports
+      one before its first tick); ``agent_up`` / ``agent_down`` must name an agent of the run
+      (``bad_id``); ``fault_start`` / ``fault_end`` must name a channel fault of the schedule
+      (``bad_id``) at its own start / end tick (``wrong_tick``), once (``duplicate``);
+    - liveliness tokens: ``alive/world`` and ``alive/agent/<1..N>``; any other token is ``bad_key``
+      (counted when it appears).
+    """
+
+    TELEMETRY_GAP = 16
+    RESYNC = 4
+
+    def __init__(self, keys: wire.Keys, n: int, k_max: int, faults: list | None = None) -> None:
+        from licm_swarm.world.channel import LinkConditions
+
+        self.keys, self.n, self.k_max = keys, n, k_max
+        self.rejects: Counter[str] = Counter()
+        self.last_tick: int | None = None
+        self.conditions = LinkConditions(n, 0.0, 0, 0, list(faults or []), 0)
+        self.fault_events: set[tuple[str, int]] = set()
+        self._ahead: tuple[int, int] = (-2, 0)  # (last tick refused beyond the window, how many in a row)
+
+    def telemetry(self, payload: bytes) -> Telemetry | None:
+        try:
+            tel = decode_telemetry(payload, self.n)
+        except wire.Reject as rej:
+            self.rejects[rej.reason] += 1
+            return None
+        k, last = tel.record.tick, self.last_tick
+        if last is not None and k <= last:
+            self.rejects["old_tick"] += 1  # a duplicate, or forged
+            return None
+        if k > self.k_max:
+            self.rejects["wrong_tick"] += 1
+            return None
+        if k > (-1 if last is None else last) + self.TELEMETRY_GAP:
+            run = self._ahead[1] + 1 if k == self._ahead[0] + 1 else 1
+            self._ahead = (k, run)
+            if run < self.RESYNC:
+                self.rejects["wrong_tick"] += 1
+                return None
+        self.last_tick = k
+        return tel
+
+    def status(self, payload: bytes) -> wire.StatusMsg | None:
+        try:
+            msg = wire.decode(payload, wire.StatusMsg)
+        except wire.Reject as rej:
+            self.rejects[rej.reason] += 1
+            return None
+        extra = msg.model_extra or {}
+        reason = None
+        if msg.kind == "done":
+            if msg.ticks > self.k_max:
+                reason = "wrong_tick"
+            elif self.last_tick is not None and msg.ticks < self.last_tick:
+                reason = "old_tick"
+        elif msg.kind == "error":
+            if self.last_tick is not None:
+                reason = "wrong_tick"
+        elif msg.kind in ("agent_up", "agent_down"):
+            agent, tick = extra.get("agent"), extra.get("tick")
+            if type(agent) is not int or not 1 <= agent <= self.n:
+                reason = "bad_id"
+            elif type(tick) is not int or not -1 <= tick <= self.k_max:
+                reason = "wrong_tick"
+        elif msg.kind in ("fault_start", "fault_end"):
+            index, tick = extra.get("index"), extra.get("tick")
+            fault = self.conditions.describe(index) if type(index) is int else None
+            if fault is None:
+                reason = "bad_id"
+            elif type(tick) is not int or tick != (fault["start"] if msg.kind == "fault_start" else fault["end"]):
+                reason = "wrong_tick"
+            elif (msg.kind, index) in self.fault_events:
+                reason = "duplicate"
+            else:
+                self.fault_events.add((msg.kind, index))
+        if reason is not None:
+            self.rejects[reason] += 1
+            return None
+        return msg
+
+    def fault_fields(self, msg: wire.StatusMsg) -> dict[str, Any]:
+        """The event of an accepted ``fault_start`` / ``fault_end`` status, from the schedule."""
+        return {"index": msg.model_extra["index"], **(self.conditions.describe(msg.model_extra["index"]) or {})}
+
+    def token(self, key: str, up: bool) -> int | None:
+        """The agent id of an agent's token, ``None`` for the world's and for tokens of no agent of
+        the run (those are counted as ``bad_key`` when they appear)."""
+        agent = self.keys.parse_alive_agent(key, self.n)
+        if agent is None and key != self.keys.alive_world and up:
+            self.rejects["bad_key"] += 1
+        return agent

@@ -146,7 +146,9 @@ class LinkConditions:
         self.base_loss = loss
         self.base_delay = delay
         self.base_jitter = jitter
-        self.faults = [f for f in faults if f.kind in self.CHANNEL_KINDS]
+        # (index in the whole schedule, fault): the index names the fault in fault_start / fault_end events
+        self.indexed = [(i, f) for i, f in enumerate(faults) if f.kind in self.CHANNEL_KINDS]
+        self.faults = [f for _, f in self.indexed]
         self.masks = [self._mask(f) for f in self.faults]
         self.rate_hz = rate_hz
         self.rng = np.random.default_rng([seed, 0x11C])
@@ -166,6 +168,33 @@ class LinkConditions:
         if ms <= 0 or not self.rate_hz:
             return 0
         return int(np.ceil(ms * self.rate_hz / 1000.0 - 1e-9))
+
+    def changes(self, tick: int) -> list[tuple[str, int]]:
+        """The channel faults that begin (``fault_start``) or end (``fault_end``) at ``tick``, as
+        (event, index in the schedule): a fault acts for ``start <= tick < end``."""
+        out = []
+        for i, f in self.indexed:
+            if f.end is not None and tick == f.end:
+                out.append(("fault_end", i))
+        for i, f in self.indexed:
+            if tick == f.start and (f.end is None or f.end > f.start):
+                out.append(("fault_start", i))
+        return out
+
+    PARAMETERS = {"delay": ("ticks", "jitter", "ms", "jitter_ms"), "loss": ("p",),
+                  "burst": ("p_good_bad", "p_bad_good", "loss_good", "loss_bad"), "partition": ("agents",)}
+
+    def describe(self, index: int) -> dict | None:
+        """What a fault event says about the channel fault at ``index`` of the schedule: its kind,
+        its parameters, its window and its directed links ([sender, receiver], 1-based; "all" for
+        every link; a partition's are the links that cross the cut).  ``None`` if there is none."""
+        for (i, f), mask in zip(self.indexed, self.masks):
+            if i == index:
+                every = f.kind != "partition" and f.links is None
+                links = "all" if every else [[int(a) + 1, int(b) + 1] for a, b in zip(*np.nonzero(mask))]
+                return {"fault": f.kind, **{k: getattr(f, k) for k in self.PARAMETERS[f.kind]},
+                        "start": f.start, "end": f.end, "links": links}
+        return None
 
     def at(self, tick: int) -> tuple[np.ndarray, np.ndarray]:
         """(loss (N, N) float, delay (N, N) int ticks) in force at ``tick``."""

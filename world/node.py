@@ -77,6 +77,7 @@ class _TickDone:
     uplink_gaps: np.ndarray
     late_delivered: np.ndarray
     late_broadcasts: np.ndarray
+    applied: np.ndarray | None = None  # the commands as the world applied them (saturated; u is as sent)
 
 
 def _receipt(given: tuple, refused: list[int], receiver: int, senders: list, receivers: list, ticks: list) -> None:
@@ -120,12 +121,25 @@ class Inbox:
 
     Zenoh callbacks call :meth:`offer` (tiny: validate, store, maybe notify); the tick loop calls
     :meth:`open` then :meth:`wait`.  Late answers for an earlier tick are counted, not used.
+
+    Every answer is checked against the run, not only the schema: the key's id must be an agent
+    of the run (``bad_key``), the tick one the world asked that agent about - the open round
+    (``not_expected`` if the agent was not asked), or a closed round of the last ``KEEP_ROUNDS``
+    ticks where it was missing (then it is late, once; a second answer is a ``duplicate``);
+    anything else is a ``wrong_tick``.  Counters are only touched under the lock (several Zenoh
+    threads call in).
     """
 
-    def __init__(self, keys: wire.Keys) -> None:
+    KEEP_ROUNDS = 256  # as long as the world keeps what each rx carried (late receipts)
+
+    def __init__(self, keys: wire.Keys, n: int | None = None) -> None:
         self.keys = keys
+        self.n = n
         self.cond = threading.Condition()
         self.round = _Round()
+        # closed rounds: (kind, tick) -> (ids that answered in time, ids still missing); a late
+        # answer moves its id from the second set to the first
+        self.closed: dict[tuple[str, int], tuple[set[int], set[int]]] = {}
         self.rejects: Counter[str] = Counter()
         self.late: Counter[int] = Counter()
         self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
@@ -134,41 +148,59 @@ class Inbox:
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
         with self.cond:
+            self._close()
             self.round = _Round(kind, tick, set(expected), {})
 
+    def _close(self) -> None:
+        """Keep what the round in progress expected and got, for answers that come later (under the lock)."""
+        r = self.round
+        if r.kind and (r.kind, r.tick) not in self.closed:
+            self.closed[(r.kind, r.tick)] = (set(r.got), r.expected - r.got.keys())
+            self.closed.pop((r.kind, r.tick - self.KEEP_ROUNDS), None)
+
+    def reject(self, reason: str) -> None:
+        with self.cond:
+            self.rejects[reason] += 1
+
     def offer(self, sample: zenoh.Sample) -> None:
-        parsed = self.keys.parse_agent_key(str(sample.key_expr))
-        if parsed is None:
-            self.rejects["bad_key"] += 1
+        parsed = self.keys.parse_agent_key(str(sample.key_expr), self.n)
+        if parsed is None or parsed[1] not in ("cmd", "pose"):
+            self.reject("bad_key")
             return
         agent, kind = parsed
         try:
             if kind == "cmd":  # every tick: the hand-written decoder, equal to the model
                 msg = wire.decode_cmd(sample.payload.to_bytes(), agent_from_key=agent)
-            elif kind == "pose":
-                msg = wire.decode(sample.payload.to_bytes(), wire.PoseMsg, agent_from_key=agent)
             else:
-                self.rejects["bad_key"] += 1
-                return
+                msg = wire.decode(sample.payload.to_bytes(), wire.PoseMsg, agent_from_key=agent)
         except wire.Reject as rej:
-            self.rejects[rej.reason] += 1
+            self.reject(rej.reason)
             return
         with self.cond:
             r = self.round
-            if kind != r.kind or msg.k != r.tick or r.closed:
-                if msg.k < r.tick or (msg.k == r.tick and (r.closed or (kind == "pose" and r.kind == "cmd"))):
-                    self.late[agent] += 1
-                    if kind == "cmd" and len(self.late_cmds) < 100_000:
-                        self.late_cmds.append(msg)
+            if kind == r.kind and msg.k == r.tick and not r.closed:
+                if agent not in r.expected:
+                    self.rejects["not_expected"] += 1  # not sent this tick's message: dead, or not up yet
+                elif agent in r.got:
+                    self.rejects["duplicate"] += 1
                 else:
-                    self.rejects["wrong_tick"] += 1
+                    r.got[agent] = msg
+                    if (r.expected - self.dead) <= r.got.keys():
+                        self.cond.notify_all()
                 return
-            if agent in r.got:
+            past = self.closed.get((kind, msg.k))
+            if past is None:
+                self.rejects["wrong_tick"] += 1  # the future, or a tick no round is kept for
+            elif agent in past[1]:  # it was missing: late, accounted, not applied
+                past[1].discard(agent)
+                past[0].add(agent)
+                self.late[agent] += 1
+                if kind == "cmd" and len(self.late_cmds) < 100_000:
+                    self.late_cmds.append(msg)
+            elif agent in past[0]:
                 self.rejects["duplicate"] += 1
-                return
-            r.got[agent] = msg
-            if (r.expected - self.dead) <= r.got.keys():
-                self.cond.notify_all()
+            else:
+                self.rejects["not_expected"] += 1
 
     def wait(self, until: float) -> dict[int, object]:
         """Block until every expected agent answered or the monotonic time ``until``; then the
@@ -181,6 +213,7 @@ class Inbox:
                     break
                 self.cond.wait(remaining)
             self.round.closed = True
+            self._close()
             return dict(self.round.got)
 
 
@@ -203,11 +236,13 @@ class World:
         self.srm_active = np.zeros(n, dtype=bool)
         self.seq_seen = np.zeros(n, dtype=np.int64)  # last relayed broadcast seq per sender
         self.channel = Channel(n, scenario.seed)
-        self.inbox = Inbox(self.keys)
+        self.inbox = Inbox(self.keys, n)
         self.started = threading.Event()
         self.stop_requested = threading.Event()
         self.stop_reason = ""
-        self.agent_rejects = np.zeros(n, dtype=np.int64)
+        self.agent_rejects: list[dict[str, int]] = [{} for _ in range(n)]  # by reason, as each agent's last command said
+        self.seq_tick = np.full(n, -1, dtype=np.int64)  # tick of the last relayed broadcast per sender
+        self.clipped = 0  # applied commands that differ from the command sent (saturated to v_max, NaN -> 0)
         self._alive_lock = threading.Lock()
         self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
         self.running = False
@@ -217,7 +252,7 @@ class World:
         try:
             msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
         except wire.Reject as rej:
-            self.inbox.rejects[rej.reason] += 1
+            self.inbox.reject(rej.reason)
             return
         if msg.cmd == "start":
             self.started.set()
@@ -229,10 +264,12 @@ class World:
                 self.inbox.cond.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        agent = self.keys.parse_alive_agent(str(sample.key_expr))
-        if agent is None or not 1 <= agent <= self.form.n:
-            return
+        agent = self.keys.parse_alive_agent(str(sample.key_expr), self.form.n)
         up = sample.kind == zenoh.SampleKind.PUT
+        if agent is None:  # a token of no agent of this run (0, N + 1, "x", ...): counted once, when it appears
+            if up:
+                self.inbox.reject("bad_key")
+            return
         with self._alive_lock:
             i = agent - 1
             was = self.alive[i]
@@ -259,6 +296,7 @@ class World:
             i = agent - 1
             if up and not was:
                 self.seq_seen[i] = 0  # a restarted process counts its broadcasts from 1 again
+                self.seq_tick[i] = tick - 1
                 self.u_hold[i] = 0.0
             elif not up and was:
                 self.channel.discard_to(i)
@@ -349,21 +387,35 @@ class World:
         poses = self.inbox.wait(until)
         return [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items())]
 
-    def _sequence_gaps(self, broadcasts: list[Broadcast]) -> np.ndarray:
-        """Broadcasts that never reached the relay show as gaps in the sender's sequence numbers."""
+    SEQ_SLACK = 64  # a sender's seq may run this far ahead of the ticks since its last broadcast
+
+    def _sequence_gaps(self, broadcasts: list[Broadcast]) -> tuple[np.ndarray, list[Broadcast]]:
+        """Broadcasts that never reached the relay show as gaps in the sender's sequence numbers.
+        An agent makes at most one broadcast per tick, so a seq that does not move forward (an old
+        or replayed one) or jumps further than the ticks since the sender's last broadcast allow
+        (plus ``SEQ_SLACK``) is not relayed (``bad_seq``): one message must not hide a sender's
+        real gaps, nor make up billions.  Returns the gaps and the broadcasts to relay."""
         gaps = np.zeros(self.form.n, dtype=np.int64)
+        kept = []
         for b in broadcasts:
-            gaps[b.sender] = max(0, b.seq - self.seq_seen[b.sender] - 1)
-            self.seq_seen[b.sender] = max(self.seq_seen[b.sender], b.seq)
-        return gaps
+            s = b.sender
+            jump = b.seq - int(self.seq_seen[s])
+            if not 1 <= jump <= b.tick - int(self.seq_tick[s]) + self.SEQ_SLACK:
+                self.inbox.reject("bad_seq")
+                continue
+            gaps[s] = jump - 1
+            self.seq_seen[s], self.seq_tick[s] = b.seq, b.tick
+            kept.append(b)
+        return gaps, kept
 
     def _relay(self, tick: int, broadcasts: list[Broadcast], alive: np.ndarray, conditions: LinkConditions
                ) -> tuple[np.ndarray, TransmitResult, dict[int, list[Broadcast]]]:
         """The radio: the tick-k broadcasts of live senders reach whoever is in range now, through
         loss and delay.  Returns the senders' sequence gaps, the per-link result and what is due."""
-        broadcasts = [b for b in broadcasts if alive[b.sender]]
-        uplink_gaps = self._sequence_gaps(broadcasts)
+        uplink_gaps, broadcasts = self._sequence_gaps([b for b in broadcasts if alive[b.sender]])
         loss, delay = conditions.at(tick)
+        for event, index in conditions.changes(tick):
+            self._status(event, index=index, tick=tick, wall=time.time())
         result = self.channel.transmit(tick, broadcasts, self.q, alive, self.scenario.limits.rho_com, loss, delay)
         return uplink_gaps, result, self.channel.due(tick)
 
@@ -500,8 +552,11 @@ class World:
             missing = self._hold_missing(cmds, live)
             late_cmds += len(missing)
             u = np.where(alive[:, None], self.u_hold, 0.0)
+            # the command as physics.step applies it (the same saturate call: the same numbers)
+            applied = np.where(alive[:, None], physics.saturate(u, lim.v_max), 0.0)
+            self.clipped += int((applied != u).any(axis=1).sum())
             pending = _TickDone(tick, leader, self.q, u, alive, self.srm_active.copy(), triggered, result, cmds, given,
-                                missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts)
+                                missing, time.monotonic() - t0, uplink_gaps, late_delivered, late_broadcasts, applied)
             self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
             # each command carried its agent's broadcast for the next tick
             broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
@@ -542,7 +597,8 @@ class World:
             late_cmds=late_cmds, world_rejects=dict(self.inbox.rejects), late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=self.channel.in_flight().astype("<i8").tobytes(), sim_time=tick * lim.dt,
             phase_ms={name: round(x / max(tick, 1) * 1e3, 4) for name, x in zip(("relay", "send", "telemetry", "wait_cmd", "finish"), phase_s)},
-            gc=gc_pauses.summary(),
+            gc=gc_pauses.summary(), clipped=self.clipped,
+            agent_rejects={str(i + 1): dict(r) for i, r in enumerate(self.agent_rejects)},
         )
         # stay until the supervisor has everything and says stop (bounded): our token going away
         # must not race the last telemetry on its way to the supervisor
@@ -555,7 +611,7 @@ class World:
         payload.  Built while the agents compute the next tick (called once per tick, in order)."""
         delivered, age = self._confirmations(done.tick, done.cmds, done.alive, done.given)
         self.heading = engine.update_heading(self.heading, done.u)
-        return self._telemetry(done.tick, done.leader, done.q, done.u, self.heading, done.alive, done.srm_active, done.triggered,
+        return self._telemetry(done.tick, done.leader, done.q, done.u if done.applied is None else done.applied, self.heading, done.alive, done.srm_active, done.triggered,
                                done.result, delivered, age, done.missing, done.tick_s, done.uplink_gaps, done.late_delivered,
                                done.late_broadcasts)
 
@@ -581,7 +637,7 @@ class World:
             "late_delivered": grid(late_delivered),
             "late_broadcasts": bytes(8 * n) if late_broadcasts is None else _le(late_broadcasts, "<i8"),
             "late": [int(a) for a in late], "tick_s": tick_s,
-            "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": int(self.agent_rejects.sum()),
+            "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": min(sum(sum(r.values()) for r in self.agent_rejects), 1 << 62),
         })
 
 

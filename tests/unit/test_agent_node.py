@@ -60,7 +60,7 @@ def test_agent_replies_validate_against_the_wire_models(triangle):
     cmd = roundtrip(brain.on_rx(wire.decode(wire.encode(msg), wire.RxMsg, 1)), wire.CmdMsg, 1)
     assert (cmd.id, cmd.k) == (1, 0)
     assert cmd.refused == []  # both deliveries received
-    assert cmd.rej == 0
+    assert cmd.rej == {}
     assert all(np.isfinite(cmd.u)) and np.hypot(*cmd.u) <= triangle.limits.v_max * (1 + 1e-12)
     assert np.hypot(*cmd.u) > 0  # out of formation: it moves
     # the command carries the broadcast for tick 1: the second broadcast, the pose it leads to
@@ -155,14 +155,15 @@ def test_state_is_accepted_only_before_the_first_rx(triangle):
     assert brain.on_rx(rx(brain, 0)) is not None
     for k in (0, 1, 5, 1000):  # once it has answered an rx, no state is taken, whatever its tick
         assert brain.on_state(state(brain, k, q=(9.0, 9.0))) is None
-    assert brain.rejects["old_tick"] == 5
+    assert brain.rejects["old_tick"] == 2 and brain.rejects["wrong_tick"] == 3  # the world sends state(0) only
     assert brain.answered == 0 and brain.seq == 2
     assert brain.q == tuple(brain.form.initial[0])  # the rejected states changed nothing
     # the same for a brain that never saw a state
     fresh = AgentBrain(triangle, 1)
     fresh.on_rx(rx(fresh, 3))
     assert fresh.on_state(state(fresh, 4)) is None
-    assert fresh.rejects["old_tick"] == 1
+    assert fresh.on_state(state(fresh, 0)) is None
+    assert fresh.rejects["wrong_tick"] == 1 and fresh.rejects["old_tick"] == 1
 
 
 def test_rx_for_an_answered_tick_is_rejected(triangle):
@@ -182,7 +183,7 @@ def test_rx_for_an_answered_tick_is_rejected(triangle):
 
 def test_a_restarted_brain_takes_rx_at_any_tick_without_state(triangle):
     # a restarted process (fresh brain) joins a run in progress: the world only sends rx
-    for k in (0, 1, 57, 1 << 40):
+    for k in (0, 1, 57, triangle.stop.k_max - 2):
         brain = AgentBrain(triangle, 2)
         cmd = roundtrip(brain.on_rx(rx(brain, k, poses=[(3, k, 9, -6.0, -2.6)])), wire.CmdMsg, 2)
         assert (cmd.k, cmd.next[0], cmd.refused) == (k, 1, [])  # its broadcasts count from 1 again
@@ -190,6 +191,12 @@ def test_a_restarted_brain_takes_rx_at_any_tick_without_state(triangle):
         assert sum(brain.rejects.values()) == 0
         assert brain.on_rx(rx(brain, k + 1))["next"][0] == 2
         assert brain.on_state(state(brain, 0)) is None
+    # but not at a tick the run never reaches: that one message would silence it for the rest of the run
+    brain = AgentBrain(triangle, 2)
+    for k in (triangle.stop.k_max, 1 << 40):
+        assert brain.on_rx(rx(brain, k)) is None
+    assert brain.rejects["wrong_tick"] == 2 and brain.answered == -1
+    assert brain.on_rx(rx(brain, 3)) is not None
 
 
 def test_agent_ignores_bad_deliveries(triangle):
@@ -202,7 +209,7 @@ def test_agent_ignores_bad_deliveries(triangle):
     cmd = roundtrip(brain.on_rx(msg), wire.CmdMsg, 1)
     assert cmd.refused == [0, 1, 2]  # rows of the rx, the last one received
     assert brain.rejects["bad_delivery"] == 3
-    assert cmd.rej == sum(brain.rejects.values()) == 4
+    assert cmd.rej == dict(brain.rejects) and sum(cmd.rej.values()) == 4
     assert set(brain.table) == {2}
 
 
@@ -479,7 +486,8 @@ def test_world_messages_validate_and_the_loop_matches_the_engine(threaded):
     for k in range(40):
         rec = eng.step()
         assert run.q_at(k).tobytes() == rec.q.tobytes(), k
-        assert run.telemetry[k]["u"] == np.asarray(rec.u, "<f8").tobytes(), k
+        # the telemetry (and the trajectory) holds the command as applied: saturated as physics.step does it
+        assert run.telemetry[k]["u"] == physics.saturate(np.asarray(rec.u), s.limits.v_max).astype("<f8").tobytes(), k
     assert world.q.tobytes() == eng.q.tobytes() == run.q_at(40).tobytes()
     # one round per tick: state(0) -> pose(0) once, then rx(k) -> cmd(k) for k = 0..39
     for a in range(1, n + 1):

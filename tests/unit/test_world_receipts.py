@@ -97,9 +97,12 @@ def test_an_answer_after_the_wait_is_late_not_lost():
                                                          "next": [6, 0.0, 0.0, 0.0]})))
     assert [(m.id, m.k) for m in w.inbox.late_cmds] == [(3, 5)]
     assert w.inbox.late[3] == 1 and 3 not in w.inbox.round.got
-    # a duplicate of an answer that was taken is late too, not a second answer
+    # a second answer for a tick that was answered in time is a duplicate: neither late nor accounted
+    # again (and so is a second late one)
     w.inbox.offer(_Sample(keys.cmd(1), wire.encode_raw({"v": 1, "kind": "cmd", "id": 1, "k": 5, "u": [0.0, 0.0]})))
-    assert w.inbox.late[1] == 1
+    w.inbox.offer(_Sample(keys.cmd(3), wire.encode_raw({"v": 1, "kind": "cmd", "id": 3, "k": 5, "u": [0.0, 0.0]})))
+    assert w.inbox.late[1] == 0 and w.inbox.late[3] == 1 and len(w.inbox.late_cmds) == 1
+    assert w.inbox.rejects["duplicate"] == 2
     # the next round takes answers again
     w.inbox.open("cmd", 6, {1, 2, 3})
     w.inbox.offer(_Sample(keys.cmd(3), wire.encode_raw({"v": 1, "kind": "cmd", "id": 3, "k": 6, "u": [0.0, 0.0]})))
