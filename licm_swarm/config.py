@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class ConfigError(ValueError):
@@ -250,7 +250,9 @@ class FaultConfig(_Section):
         None, description="Directed links [sender, receiver] it acts on (delay, loss, burst); default all."
     )
     agents: list[int] = Field(default_factory=list, description="partition: the ids cut off from the rest.")
-    target: str | None = Field(None, description="crash / freeze: an agent id, or 'leader' (the leader at that tick).")
+    target: str | None = Field(
+        None, description="crash / freeze: an agent id (an integer or its digits: 2 or \"2\"), or 'leader' (the leader at that tick)."
+    )
     ticks: int = Field(0, ge=0, le=10_000, description="delay: extra delay in ticks.")
     jitter: int = Field(0, ge=0, le=10_000, description="delay: extra uniform 0..jitter ticks.")
     ms: float = Field(0.0, ge=0, le=600_000, description="delay in milliseconds (realtime clock; rounded up to ticks).")
@@ -262,6 +264,12 @@ class FaultConfig(_Section):
     loss_bad: float = Field(1.0, ge=0, le=1, description="burst: loss probability in the bad state.")
     restart_after: int | None = Field(None, ge=1, description="crash: restart the process this many ticks later.")
     duration_s: float | None = Field(None, gt=0, le=3600, description="freeze: resume (SIGCONT) after this many seconds.")
+
+    @field_validator("target", mode="before")
+    @classmethod
+    def _target_id(cls, value: Any) -> Any:
+        """TOML ``target = 2`` is the agent id 2, as ``target = "2"`` (not a bool: ``true`` is no id)."""
+        return str(value) if type(value) is int else value
 
     @model_validator(mode="after")
     def _check(self) -> FaultConfig:
