@@ -66,6 +66,7 @@ class LawParams:
     law: str = "licm"
     leader_speed: float = 0.06
     velocity_window: int = 2
+    feedforward_gain: float = 0.95
 
     def __post_init__(self) -> None:
         for name in ("epsilon", "gamma", "rho_m", "rho_a", "v_max"):
@@ -82,13 +83,13 @@ class LawParams:
             raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
         if self.law not in LAWS:
             raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
-        if not self.leader_speed > 0 or self.velocity_window < 0:
-            raise ValueError("leader_speed must be > 0 and velocity_window >= 0")
+        if not self.leader_speed > 0 or self.velocity_window < 0 or not 0 <= self.feedforward_gain <= 1:
+            raise ValueError("leader_speed must be > 0, velocity_window >= 0 and feedforward_gain in [0, 1]")
 
     @property
     def feedforward(self) -> bool:
         """Whether followers add their neighbours' estimated velocity (the ``licm`` law; a window of 0 turns it off)."""
-        return self.law == "licm" and self.velocity_window > 0
+        return self.law == "licm" and self.velocity_window > 0 and self.feedforward_gain > 0
 
     @classmethod
     def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here
@@ -114,6 +115,7 @@ class LawParams:
             law=c.law,
             leader_speed=c.leader_speed,
             velocity_window=c.velocity_window,
+            feedforward_gain=c.feedforward_gain,
         )
 
 
@@ -411,10 +413,11 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
         follower: ``u_i = sat(epsilon c_i + mu f_i + Gamma)``
     ``licm`` law (default):
         leader:   ``u_N = sat(sat_{leader_speed}(gamma (g - q_N)) + kappa c_N + mu f_N + Gamma)``
-        follower: ``u_i = sat(epsilon c_i + mean_j v_j + mu f_i + Gamma)``
+        follower: ``u_i = sat(epsilon c_i + alpha mean_j v_j + mu f_i + Gamma)``
     with ``f`` the repulsion from obstacles (range ``rho_m``) and other agents (range ``rho_a``),
     ``sat`` the saturation to ``v_max``, ``v_j`` a neighbour's velocity estimated from its
-    received broadcasts and ``g`` the target moved clear of the leader's sensed obstacles
+    received broadcasts, ``alpha`` the feed-forward gain (below 1: the copying of neighbours'
+    velocities must not sustain oscillations of its own) and ``g`` the target moved clear of the leader's sensed obstacles
     (:func:`clear_goal`).  The batch must hold at most one leader.
     """
     q = inputs.q
@@ -435,7 +438,7 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
             tx, ty = clear_goal((tx, ty), inputs.obs_q[inputs.obs_owner == lead[0]].tolist(), params.rho_m)
         pull = saturate(attraction(q, np.array([tx, ty]), params.gamma), params.leader_speed)
         count = np.bincount(inputs.vel_owner, minlength=n).astype(float)
-        mean_v = scatter_sum(n, inputs.vel_owner, inputs.vel) / np.where(count > 0, count, 1.0)[:, None]
+        mean_v = (scatter_sum(n, inputs.vel_owner, inputs.vel) / np.where(count > 0, count, 1.0)[:, None]) * params.feedforward_gain
         goal = np.where(leader, pull + params.kappa * c, params.epsilon * c + mean_v)
     repulsive = params.mu * f
     gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
@@ -567,7 +570,7 @@ def one_agent_command(
             vys.append(vy)
         mvx, mvy = _row_sums(vxs, vys)
         count = float(len(vxs)) if vxs else 1.0
-        gx, gy = p.epsilon * cx + mvx / count, p.epsilon * cy + mvy / count
+        gx, gy = p.epsilon * cx + (mvx / count) * p.feedforward_gain, p.epsilon * cy + (mvy / count) * p.feedforward_gain
     rx, ry = p.mu * fx, p.mu * fy
     # stress response, eq. (9)
     triggered = False

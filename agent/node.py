@@ -161,16 +161,27 @@ class AgentBrain:
         """What this agent knows now; rows ordered by sender id, as the batch path orders them."""
         oldest = self.tick - self.stale_after
         fresh = {j: v[2] for j, v in self.table.items() if v[0] >= oldest}
-        nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours if j in fresh]
         others = [fresh[j] for j in sorted(fresh)]
-        velocities = []
-        if self.window:
-            for j in self.neighbours:
-                if j in fresh and j in self.history:
-                    v = velocity_estimate(self.history[j], self.window, self.dt)
-                    if v is not None:
-                        velocities.append(v)
-        return AgentInputs(self.q, self.leader() == self.i, self.target, nbr, self.obs, others, velocities)
+        leads = self.leader() == self.i
+        # licm: the leader waits only for the neighbours it hears now (an old pose looks like lag)
+        current = leads and self.params.law == "licm"
+        if not self.window:
+            nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours
+                   if j in fresh and not (current and self.table[j][0] < self.tick)]
+            return AgentInputs(self.q, leads, self.target, nbr, self.obs, others, [])
+        nbr, velocities = [], []
+        for j in self.neighbours:
+            if j not in fresh or (current and self.table[j][0] < self.tick):
+                continue
+            x, y = fresh[j]
+            v = velocity_estimate(self.history[j], self.window, self.dt) if j in self.history else None
+            if v is not None:
+                velocities.append(v)
+                age = self.tick - self.table[j][0]
+                if age > 0:  # a late or lost broadcast: where the neighbour is now, at its estimated velocity
+                    x, y = x + (age * self.dt) * v[0], y + (age * self.dt) * v[1]
+            nbr.append((x, y) + self.offset_diff[j])
+        return AgentInputs(self.q, leads, self.target, nbr, self.obs, others, velocities)
 
 
 class AgentNode:

@@ -136,6 +136,11 @@ class ControlConfig(_Section):
         2, ge=0, le=1000,
         description="licm: a neighbour's velocity is estimated over at most this many ticks of its broadcasts (0: no feed-forward).",
     )
+    feedforward_gain: float = Field(
+        0.95, ge=0, le=1,
+        description="licm: weight of the neighbours' mean velocity in a follower's command (0: no feed-forward); "
+        "below 1 so that delayed copies of each other's velocity die out instead of ringing.",
+    )
 
 
 class GainsConfig(_Section):

@@ -333,6 +333,49 @@ def test_the_stale_limit_is_the_scenario_s():
     assert len(brain.inputs().nbr) == 0
 
 
+def test_velocity_estimates_come_from_the_received_broadcasts(triangle):
+    # agent 1's neighbours are 2 and 3; agent 2 moves +0.1 in x per tick, agent 3 is heard once
+    brain = AgentBrain(triangle, 1)
+    brain.on_state(state(brain, 0))
+    for k in range(3):
+        brain.on_rx(rx(brain, k, poses=[(2, k, k + 1, -2.5 + 0.1 * k, -4.0)] + ([(3, 0, 1, -6.0, -2.6)] if k == 0 else [])))
+    inp = brain.inputs()
+    assert inp.velocities == [pytest.approx((0.1, 0.0))]  # over the window of 2 ticks: (0.2 - 0.0) / 2
+    assert brain.history[1] == [(0, -2.5, -4.0), (1, -2.4, -4.0), (2, -2.5 + 0.2, -4.0)]
+    # the paper's law keeps no history and estimates nothing
+    paper = AgentBrain(resolve(shape="triangle", overrides=["control.law=paper"]), 1)
+    for k in range(3):
+        paper.on_rx(rx(paper, k, poses=[(2, k, k + 1, -2.5 + 0.1 * k, -4.0)]))
+    assert paper.history == {} and paper.inputs().velocities == []
+
+
+def test_a_late_neighbour_is_placed_where_its_velocity_says_it_is_now(triangle):
+    # broadcasts of ticks 0..2 arrive with a delay of 3 ticks: at tick 5 the newest is tick 2
+    brain = AgentBrain(triangle, 1)
+    brain.on_state(state(brain, 0))
+    for k in range(6):
+        sent = k - 3
+        brain.on_rx(rx(brain, k, poses=[(2, sent, sent + 1, -2.5 + 0.1 * sent, -4.0)] if sent >= 0 else []))
+    x, y = brain.inputs().nbr[0][:2]
+    assert (x, y) == pytest.approx((-2.5 + 0.1 * 5, -4.0))  # seen at tick 2, moved on 3 ticks at 0.1
+
+
+def test_the_leader_waits_only_for_neighbours_it_hears_now(triangle):
+    brain = AgentBrain(triangle, 3)  # the leader; neighbours 1 and 2
+    brain.on_state(state(brain, 0))
+    brain.on_rx(rx(brain, 0, poses=[(1, 0, 1, -4.0, -1.5), (2, 0, 1, -2.5, -4.0)]))
+    assert len(brain.inputs().nbr) == 2
+    brain.on_rx(rx(brain, 1, poses=[(1, 1, 2, -4.0, -1.5)]))  # agent 2's pose of tick 1 is late
+    inp = brain.inputs()
+    assert [r[:2] for r in inp.nbr] == [(-4.0, -1.5)]
+    assert inp.agents == [(-4.0, -1.5), (-2.5, -4.0)]  # still avoided: collision avoidance uses it
+    # a follower keeps using a fresh but not current neighbour; the paper's leader too
+    paper = AgentBrain(resolve(shape="triangle", overrides=["control.law=paper"]), 3)
+    paper.on_rx(rx(paper, 0, poses=[(1, 0, 1, -4.0, -1.5), (2, 0, 1, -2.5, -4.0)]))
+    paper.on_rx(rx(paper, 1, poses=[(1, 1, 2, -4.0, -1.5)]))
+    assert len(paper.inputs().nbr) == 2
+
+
 # ------------------------------------------------------------------------------------------
 # the world's messages, built by the real World loop with fake publishers
 

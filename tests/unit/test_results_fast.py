@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from licm_swarm.supervisor import results
+from licm_swarm.supervisor import figures, results
 from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
 from licm_swarm.supervisor.results import (
     CSV_COLUMNS,
@@ -29,7 +29,7 @@ from licm_swarm.supervisor.results import (
 )
 from licm_swarm.world import physics
 
-from licm_swarm import wire
+from licm_swarm import engine, wire
 from licm_swarm.engine import TickRecord
 from licm_swarm.formation import Formation
 from licm_swarm.scenarios import resolve
@@ -60,6 +60,8 @@ class ReferenceWriter:
         self.min_obstacle = math.inf
         self.min_agent = math.inf
         self.arrival_tick = None
+        self._goal = self.form.target.copy()
+        self._figures: list[tuple[float, float, int, np.ndarray, float, np.ndarray]] = []
 
     def event(self, kind: str, tick: int, **fields: Any) -> None:
         record = {"tick": int(tick), "wall": round(time.time() - self._t0, 6), "kind": kind, **fields}
@@ -89,7 +91,19 @@ class ReferenceWriter:
             other = {"obstacle": j + 1} if kind == "obstacle" else {"other": j + 1}
             self.event("collision", rec.tick, agent=i + 1, with_=kind, distance=distance[key], **other)
         self._contacts = now
-        if self.arrival_tick is None and physics.arrived(rec.q[rec.leader], self.form.target, self.scenario.stop.arrival_tolerance):
+        # the per-tick figures, with the single-tick functions
+        err = physics.formation_errors(rec.q, self.form.offsets, rec.leader, rec.alive)
+        live = err[np.isfinite(err)]
+        goal = engine.leader_goal(self.scenario, self.form, rec.q, rec.alive, rec.leader)
+        distance = float(physics.norm2(rec.q[rec.leader] - goal))
+        sq = np.where(rec.alive, np.nan_to_num(err), 0.0) ** 2  # summed as the batch sums (zeros for the dead)
+        self._figures.append((float(live.max()) if len(live) else math.nan, float(sq.sum()), len(live), goal, distance,
+                              figures.apf_active(self.scenario, self.form, rec.q, rec.alive)))
+        if not np.array_equal(goal, self._goal):
+            reason = "target within rho_m of a sensed obstacle or body" if not np.array_equal(goal, self.form.target) else "clear again"
+            self.event("goal_moved", rec.tick, goal=goal.tolist(), **{"from": self._goal.tolist()}, target=self.form.target.tolist(), reason=reason)
+            self._goal = goal
+        if self.arrival_tick is None and distance <= self.scenario.stop.arrival_tolerance:
             self.arrival_tick = rec.tick
             self.event("arrival", rec.tick, agent=rec.leader + 1)
 
@@ -104,6 +118,10 @@ class ReferenceWriter:
             "srm_active": np.array([r.srm_active for r in rows], dtype=bool).reshape(len(rows), n),
             "leader": np.array([r.leader for r in rows], dtype=np.int64),
             "obstacles": self.form.obstacles, "target": self.form.target, "offsets": self.form.offsets,
+            "formation_error": np.array([f[0] for f in self._figures], dtype=float),
+            "leader_distance": np.array([f[4] for f in self._figures], dtype=float),
+            "goal": np.array([f[3] for f in self._figures], dtype=float).reshape(len(rows), 2),
+            "apf_active": np.array([f[5] for f in self._figures], dtype=bool).reshape(len(rows), n),
         }
 
     def metrics(self, complete: bool, reason: str) -> dict[str, Any]:
@@ -122,13 +140,28 @@ class ReferenceWriter:
                 "formation_error_rms": float(np.sqrt(np.mean(live_err**2))) if len(live_err) else None,
                 "path_length": {str(i + 1): float(v) for i, v in enumerate(steps.sum(axis=0))},
                 "leader": leader + 1, "alive": [int(i) + 1 for i in np.flatnonzero(alive)],
+                "goal": self._figures[-1][3].tolist(), "final_goal_distance": self._figures[-1][4],
             }
+            stop = self.scenario.stop
+            arrived = bool(self._figures[-1][4] <= stop.arrival_tolerance
+                           and (not len(live_err) or float(np.max(live_err)) <= stop.formation_tolerance))
         else:
             final = {"ticks": 0, "final_target_distance": None, "formation_error_max": None, "formation_error_rms": None, "path_length": {}}
+            arrived = False
+        window = [(r.tick, f) for r, f in zip(self._rows, self._figures) if r.tick >= self.scenario.stop.transit_from]
+        if window:
+            worst = [f[0] for _, f in window if math.isfinite(f[0])]
+            count = sum(f[2] for _, f in window)
+            transit = {"transit_window": [self.scenario.stop.transit_from, window[-1][0]],
+                       "transit_formation_error_max": max(worst) if worst else None,
+                       "transit_formation_error_rms": math.sqrt(float(np.sum([f[1] for _, f in window])) / count) if count else None}
+        else:
+            transit = {"transit_window": None, "transit_formation_error_max": None, "transit_formation_error_rms": None}
         return {
             "complete": complete, "reason": reason, "mode": self.mode,
-            "arrived": bool(final["final_target_distance"] is not None and final["final_target_distance"] <= self.scenario.stop.arrival_tolerance),
-            "arrival_tick": self.arrival_tick, **final,
+            "arrived": arrived,
+            "arrival_tick": self.arrival_tick, **final, **transit,
+            "apf_active_agent_ticks": int(sum(f[5].sum() for f in self._figures)),
             "min_obstacle_clearance": results._finite(self.min_obstacle), "min_agent_separation": results._finite(self.min_agent),
             "collision_limits": {"agent_obstacle": lim.agent_radius + lim.obstacle_radius, "agent_agent": 2 * lim.agent_radius},
             "collisions": self.collisions, "srm_triggers": int(self.srm_triggers.sum()),
