@@ -33,6 +33,7 @@ SetOpt = Annotated[
 ]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", help="Run directory (default runs/<timestamp>-<name>/).")]
 PlotOpt = Annotated[bool, typer.Option("--plots/--no-plots", help="Write the figures at the end of the run.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="--out may name an earlier run's directory: its files are deleted first.")]
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -47,8 +48,66 @@ def load_scenario(shape: str | None, config: Path | None, agents: int | None, ov
     try:
         return resolve(shape=shape, config=config, agents=agents, overrides=overrides or [])
     except ConfigError as exc:
-        fail(str(exc))
+        fail(_blame_override(str(exc), overrides or []))
         raise  # unreachable; for type checkers
+
+
+def _blame_override(message: str, overrides: list[str]) -> str:
+    """``--shape triangle: clock.rate_hz: ...`` names the flag instead when a ``--set`` put that value there."""
+    for text in reversed(overrides):
+        key = text.partition("=")[0].strip()
+        marker = f": {key}: "
+        if key and marker in message and not message.startswith("--set"):
+            return f"--set {text}: {message.split(marker, 1)[1]}"
+    return message
+
+
+def _check_out(out: Path | None, force: bool) -> None:
+    """``--out``: refuse a file, a place that cannot be created, a non-empty directory without --force."""
+    from licm_swarm.supervisor.rundir import check_out
+
+    try:
+        check_out(out, force)
+    except ConfigError as exc:
+        fail(str(exc))
+
+
+def _replace_out(out: Path | None, force: bool) -> None:
+    """With --force, the old run's files go before the new run writes a single one."""
+    from licm_swarm.supervisor.rundir import clear_run_dir
+
+    if force and out is not None:
+        try:
+            clear_run_dir(out)
+        except OSError as exc:
+            fail(f"--out {out}: cannot clear the old run: {exc}")
+
+
+def _check_process_faults_supported(scenario: Scenario, command: str, hint: str) -> None:
+    from licm_swarm.supervisor.faults import PROCESS_KINDS, describe
+
+    bad = [f"faults[{i}] ({describe(f)})" for i, f in enumerate(scenario.faults) if f.kind in PROCESS_KINDS]
+    if bad:
+        fail(f"{command} cannot carry out process faults: {', '.join(bad)}; {hint}")
+
+
+def _check_faults_possible(scenario: Scenario, count: int | None = None) -> None:
+    """The scenario's own ``[[faults]]`` (the first ``count``) that cannot happen: one line, exit 2."""
+    from licm_swarm.supervisor.faults import describe, impossible
+
+    for i, f in enumerate(scenario.faults[:count]):
+        problem = impossible(f, scenario.n, scenario.stop.k_max)
+        if problem:
+            fail(f"faults[{i}] ({describe(f)}): {problem}")
+
+
+def exit_code(metrics: dict) -> int:
+    """0: completed and arrived; 1: completed but did not arrive (k_max, leader lost, formation apart) or aborted;
+    130: interrupted.  (2: bad input or refused and 3: cannot connect end before a run.)"""
+    reason = str(metrics.get("reason") or "")
+    if reason.startswith("interrupted"):
+        return 130
+    return 0 if metrics.get("complete") and metrics.get("arrived") else 1
 
 
 def _summary_line(metrics: dict) -> str:
@@ -77,11 +136,22 @@ def sim(
     set_: SetOpt = None,
     out: OutOpt = None,
     plots: PlotOpt = True,
+    force: ForceOpt = False,
 ) -> None:
     """Run a scenario in the in-process engine (all agents vectorised in one process)."""
+    from licm_swarm.supervisor.faults import describe
     from licm_swarm.supervisor.sim import run_sim
 
+    _check_out(out, force)
     scenario = load_scenario(shape, config, agents, set_)
+    # the engine has the ideal channel and no processes: a scenario with faults would run without them
+    unmodelled = [f"faults[{i}] ({describe(f)})" for i, f in enumerate(scenario.faults)]
+    unmodelled += [f"channel.{k}={getattr(scenario.channel, k)}" for k in ("loss", "delay", "jitter") if getattr(scenario.channel, k)]
+    if unmodelled:
+        source = f"--config {config}" if config is not None else "the scenario"
+        fail(f"sim: the in-process engine has an ideal channel and no processes, it cannot model {', '.join(unmodelled)}; "
+             f"run it with: licm-swarm up {source}")
+    _replace_out(out, force)
     code = run_sim(scenario, out, plots)
     raise typer.Exit(code)
 
@@ -93,11 +163,45 @@ RunIdOpt = Annotated[Optional[str], typer.Option("--run-id", help="Key prefix li
 WaitOpt = Annotated[float, typer.Option("--wait", help="Seconds to wait for the router / peers to come up.", envvar="LICM_WAIT")]
 
 
+def _check_clock(clock: str | None, rate: float | None) -> None:
+    if clock is not None and clock not in ("lockstep", "realtime"):
+        fail(f"--clock {clock}: use lockstep or realtime")
+    if rate is not None and not 0 < rate <= 10_000:
+        fail(f"--rate {rate:g}: the realtime tick rate must be > 0 and <= 10000 (Hz)")
+
+
+def _role_endpoints(scenario: Scenario, mode: str | None, connect: list[str] | None, listen: list[str] | None, wait: float):
+    """The role's endpoints (scenario, environment, flags); a bad mode, endpoint or wait names its flag."""
+    import os
+
+    from licm_swarm import zsession
+
+    if not 0 < wait <= 86_400:
+        fail(f"--wait {wait:g}: seconds, > 0")
+    if mode is not None and mode not in ("peer", "client", "router"):
+        fail(f"--mode {mode}: use peer, client or router")
+    env = os.environ
+    for flag, values, env_key in (("--connect", connect, zsession.ENV_CONNECT), ("--listen", listen, zsession.ENV_LISTEN)):
+        given = [f"{flag} {v}" for v in values] if values else [f"{env_key}={v}" for v in zsession._split(env.get(env_key, ""))]
+        for label in given:
+            v = label.split("=", 1)[1] if not values else label.split(" ", 1)[1]
+            problem = zsession.endpoint_problem(v, listening=flag == "--listen")
+            if problem:
+                fail(f"{label}: {problem}")
+    ep = zsession.role_endpoints(scenario.zenoh, mode, connect, listen, wait)
+    if ep.mode not in ("peer", "client", "router"):
+        fail(f"{zsession.ENV_MODE}={ep.mode}: use peer, client or router")
+    if ep.mode == "client" and not ep.connect:
+        fail("--mode client needs --connect ENDPOINT (the router), e.g. --connect tcp/10.0.0.1:7447")
+    return ep
+
+
 def _scenario_with_faults(
     shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze, restart_after, failover  # noqa: ANN001
 ) -> Scenario:
     from licm_swarm.supervisor.faults import cli_faults
 
+    _check_clock(clock, rate)
     overrides = list(set_ or [])
     if clock is not None:
         overrides.append(f"clock.mode={json.dumps(clock)}")
@@ -106,8 +210,10 @@ def _scenario_with_faults(
     if not failover:
         overrides.append("agents.failover=false")
     scenario = load_scenario(shape, config, agents, overrides)
+    _check_faults_possible(scenario)
     try:
-        extra = cli_faults(delay, jitter, loss, burst, kill or [], freeze or [], partition or [], restart_after)
+        extra = cli_faults(delay, jitter, loss, burst, kill or [], freeze or [], partition or [], restart_after,
+                           n=scenario.n, k_max=scenario.stop.k_max)
     except ConfigError as exc:
         fail(str(exc))
     if not extra:
@@ -155,6 +261,7 @@ def up(
     topology: Annotated[str, typer.Option("--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.", envvar="LICM_TOPOLOGY")] = "peer",
     run_id: RunIdOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
+    force: ForceOpt = False,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
@@ -162,8 +269,9 @@ def up(
     if topology not in ("peer", "router"):
         fail(f"--topology {topology!r}: use peer or router")
     _check_run_id(run_id)
+    _check_out(out, force)
     scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze, restart_after, failover)
-    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id))
+    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force))
     raise typer.Exit(code)
 
 
@@ -181,15 +289,24 @@ def supervise(
     run_id: RunIdOpt = "default",
     wait: WaitOpt = 60.0,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
+    force: ForceOpt = False,
 ) -> None:
-    """Supervise roles started elsewhere: wait for their tokens, start, watch and record the run."""
+    """Supervise roles started elsewhere: wait for their tokens, start, watch and record the run.
+
+    Exit codes: 0 arrived, 1 did not arrive or aborted, 2 bad input, 3 cannot connect or the roles
+    never came up (no run directory is left then), 130 interrupted."""
+    from licm_swarm import zsession
     from licm_swarm.supervisor.launch import UpOptions, run_up
-    from licm_swarm.zsession import role_endpoints
 
     _check_run_id(run_id)
+    _check_out(out, force)
     scenario = load_scenario(shape, config, agents, set_)
-    ep = role_endpoints(scenario.zenoh, mode or "client", connect, listen, wait)
-    code = run_up(scenario, out, UpOptions(plots=plots, progress=progress, run_id=run_id, attach=ep, startup_timeout=wait))
+    _check_faults_possible(scenario)
+    _check_process_faults_supported(
+        scenario, "supervise", "it owns no process (the roles run elsewhere); remove them, or run the scenario with licm-swarm up")
+    ep = _role_endpoints(scenario, mode or "client", connect, listen, wait)
+    zsession.announce("supervise", f"the world's and agents 1..{scenario.n}'s liveliness tokens (up to {wait:g} s), run {run_id!r}")
+    code = run_up(scenario, out, UpOptions(plots=plots, progress=progress, run_id=run_id, attach=ep, startup_timeout=wait, force_out=force))
     raise typer.Exit(code)
 
 
@@ -208,13 +325,16 @@ def world(
     """The world role alone (e.g. in a container); with --mode router it is also the Zenoh router."""
     from licm_swarm.proc import become_supervised_child
     from licm_swarm.world.node import World
-    from licm_swarm.zsession import role_endpoints
+
+    from licm_swarm import zsession
 
     become_supervised_child()
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
-    ep = role_endpoints(scenario.zenoh, mode, connect, listen, wait)
-    raise typer.Exit(World(scenario, run_id, ep, startup_timeout=max(wait, 60.0)).run())
+    ep = _role_endpoints(scenario, mode, connect, listen, wait)
+    timeout = max(wait, 60.0)
+    zsession.announce("world", f"the supervisor's start and agents 1..{scenario.n} (up to {timeout:g} s), run {run_id!r}")
+    raise typer.Exit(World(scenario, run_id, ep, startup_timeout=timeout).run())
 
 
 @app.command()
@@ -234,16 +354,17 @@ def agent(
     """One agent role alone (e.g. in a container)."""
     import signal as _signal
 
+    from licm_swarm import zsession
     from licm_swarm.agent.node import AgentNode
     from licm_swarm.proc import become_supervised_child
-    from licm_swarm.zsession import role_endpoints
 
     become_supervised_child()
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
     if not 1 <= agent_id <= scenario.n:
         fail(f"--id {agent_id}: not an agent id in 1..{scenario.n}")
-    ep = role_endpoints(scenario.zenoh, mode, connect, listen, wait)
+    ep = _role_endpoints(scenario, mode, connect, listen, wait)
+    zsession.announce(f"agent {agent_id}", f"the world's ticks (they start when the supervisor starts the run), run {run_id!r}")
     node = AgentNode(scenario, agent_id, run_id, ep, rejoin)
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         if _signal.getsignal(sig) is not _signal.SIG_IGN:
@@ -260,15 +381,23 @@ def router(
     import signal as _signal
     import threading
 
+    from licm_swarm import zsession
     from licm_swarm.zsession import Endpoints, open_session
 
+    for flag, values in (("--listen", listen), ("--connect", connect)):
+        for v in values or []:
+            problem = zsession.endpoint_problem(v, listening=flag == "--listen")
+            if problem:
+                fail(f"{flag} {v}: {problem}")
     endpoints = Endpoints(mode="router", listen=tuple(listen or ["tcp/0.0.0.0:7447"]), connect=tuple(connect or [])).with_env()
+    typer.echo(f"licm-swarm router: starting, listening on {', '.join(endpoints.listen)}"
+               + (f", connecting to {', '.join(endpoints.connect)}" if endpoints.connect else ""), err=True)
     stop = threading.Event()
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         _signal.signal(sig, lambda *_: stop.set())
     try:
         with open_session(endpoints):
-            typer.echo(f"licm-swarm router: listening on {', '.join(endpoints.listen)}", err=True)
+            typer.echo(f"licm-swarm router: routing on {', '.join(endpoints.listen)}; waiting for clients (Ctrl-C stops)", err=True)
             while not stop.wait(0.5):
                 pass
     except Exception as exc:  # zenoh.ZError: cannot listen
@@ -285,15 +414,20 @@ def sweep(
     delay: Annotated[str, typer.Option("--delay", help="Comma-separated delays in ticks.")] = "0",
     out: OutOpt = None,
     parallel: Annotated[int, typer.Option("--parallel", "-j", help="Cells run at once (default: cores).")] = 0,
+    force: ForceOpt = False,
 ) -> None:
     """Run a loss x delay grid through the emulator; write sweep.csv and heatmaps."""
     from licm_swarm.supervisor.sweep import parse_grid, run_sweep
 
+    if parallel < 0:
+        fail(f"--parallel {parallel}: cells at once, >= 1 (0: as many as cores)")
+    _check_out(out, force)
     scenario = load_scenario(shape, config, agents, set_)
     try:
         losses, delays = parse_grid("--loss", loss, float, upper=1.0), parse_grid("--delay", delay, int)
     except ConfigError as exc:
         fail(str(exc))
+    _replace_out(out, force)
     raise typer.Exit(run_sweep(scenario, losses, delays, out, parallel))
 
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
+import sys
 from dataclasses import dataclass, field, replace
 
 import zenoh
@@ -99,8 +101,62 @@ def make_config(ep: Endpoints) -> zenoh.Config:
     return conf
 
 
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "vsock", "serial")
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def endpoint_problem(text: str, listening: bool = False) -> str | None:
+    """Why ``text`` is not a Zenoh endpoint (``PROTOCOL/ADDRESS``, e.g. ``tcp/10.0.0.1:7447``), or None."""
+    proto, sep, address = text.partition("/")
+    address = re.split(r"[?#]", address, maxsplit=1)[0]
+    if not sep or not address:
+        return "expected PROTOCOL/ADDRESS, e.g. tcp/10.0.0.1:7447"
+    if proto not in PROTOCOLS:
+        return f"unknown protocol {proto!r}; use one of {', '.join(PROTOCOLS)}"
+    if proto in _HOST_PORT:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or not (0 if listening else 1) <= int(port) <= 65535:
+            return f"expected {proto}/HOST:PORT with a port in {0 if listening else 1}..65535, e.g. {proto}/10.0.0.1:7447"
+    return None
+
+
+def _clean(text: str) -> str:
+    """A Zenoh error without the Rust source locations it carries (`` at /path/file.rs:12.``)."""
+    return re.sub(r"\s+at\s+/\S+?\.rs:\d+\.?", "", text).strip().rstrip(".")
+
+
+_role: str | None = None  # set by a role started by hand: open_session then says what it does
+_waits_for = ""
+
+
+def announce(role: str | None, waits_for: str = "") -> None:
+    """Make :func:`open_session` print (stderr) one line when it starts connecting and one when
+    connected, with what the role then waits for."""
+    global _role, _waits_for
+    _role, _waits_for = role, waits_for
+
+
 def open_session(ep: Endpoints) -> zenoh.Session:
-    return zenoh.open(make_config(ep))
+    """Open a session; a failure is a :class:`zenoh.ZError` with a one-line message that names the endpoints."""
+    conf = make_config(ep)
+    waits_for = _waits_for
+    where = (f"connecting to {', '.join(ep.connect)} (up to {ep.connect_timeout_ms / 1000:g} s)" if ep.connect else "")
+    if ep.listen:
+        where += ("; " if where else "") + f"listening on {', '.join(ep.listen)}"
+    if _role:
+        print(f"licm-swarm {_role}: starting, Zenoh {ep.mode}" + (f", {where}" if where else ""), file=sys.stderr, flush=True)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        detail = _clean(str(exc))
+        if "Unable to connect" in detail and ep.connect:
+            raise zenoh.ZError(f"cannot connect to {', '.join(ep.connect)} within {ep.connect_timeout_ms / 1000:g} s "
+                               f"(is the router or peer up and reachable?)") from None
+        raise zenoh.ZError(detail) from None
+    if _role:
+        print(f"licm-swarm {_role}: " + (f"connected to {', '.join(ep.connect)}" if ep.connect else "session open")
+              + (f"; waiting for {waits_for}" if waits_for else ""), file=sys.stderr, flush=True)
+    return session
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -19,7 +19,9 @@ from licm_swarm.config import ConfigError, FaultConfig, format_validation_error
 
 _KILL = re.compile(r"^(leader|\d+)@(\d+)$")
 _FREEZE = re.compile(r"^(leader|\d+)@(\d+):(\d+(?:\.\d+)?)s$")
-_WINDOW = re.compile(r"^(\d+(?:\.\d+)?)(?:@(\d+)(?::(\d+))?)?$")
+_WINDOW = re.compile(r"^(-?\d+(?:\.\d+)?)(?:@(-?\d+)(?::(-?\d+))?)?$")
+PROCESS_KINDS = ("crash", "freeze")
+CHANNEL_KINDS = ("delay", "loss", "burst", "partition")
 
 
 def _fault(flag: str, text: str, **fields: object) -> FaultConfig:
@@ -45,32 +47,49 @@ def parse_freeze(text: str) -> FaultConfig:
     return _fault("--freeze", text, kind="freeze", target=m.group(1), start=int(m.group(2)), duration_s=float(m.group(3)))
 
 
-def parse_window(flag: str, text: str) -> tuple[float, int, int | None]:
-    """``VALUE`` or ``VALUE@START`` or ``VALUE@START:END`` -> (value, start, end)."""
+def parse_window(flag: str, text: str, unit: str = "") -> tuple[float, int, int | None]:
+    """``VALUE`` or ``VALUE@START`` or ``VALUE@START:END`` -> (value, start, end); VALUE, START and END >= 0."""
     m = _WINDOW.match(text.strip())
     if not m:
         raise ConfigError(f"{flag} {text!r}: expected VALUE, VALUE@START or VALUE@START:END")
-    return float(m.group(1)), int(m.group(2) or 0), int(m.group(3)) if m.group(3) else None
+    value = float(m.group(1))
+    if value < 0:
+        raise ConfigError(f"{flag} {text!r}: must be >= 0" + (f" ({unit})" if unit else ""))
+    start, end = int(m.group(2) or 0), int(m.group(3)) if m.group(3) else None
+    if start < 0 or (end is not None and end < 0):
+        raise ConfigError(f"{flag} {text!r}: ticks START and END must be >= 0")
+    return value, start, end
 
 
 def cli_faults(
     delay: str | None, jitter: int, loss: str | None, burst: str | None, kills: list[str], freezes: list[str],
-    partitions: list[str], restart_after: int | None,
+    partitions: list[str], restart_after: int | None, n: int | None = None, k_max: int | None = None,
 ) -> list[dict]:
-    """The fault tables that the ``up`` flags ask for (appended to the scenario's ``[[faults]]``)."""
-    out: list[FaultConfig] = []
+    """The fault tables that the ``up`` flags ask for (appended to the scenario's ``[[faults]]``).
+
+    With ``n`` and ``k_max`` (the scenario's agent count and ``stop.k_max``), a fault that cannot
+    happen - an agent id not in 1..n, a start at or after k_max - is refused naming its flag."""
+    out: list[tuple[str, FaultConfig]] = []  # (flag and text, fault)
+    if not 0 <= jitter <= 10_000:
+        raise ConfigError(f"--jitter {jitter}: must be >= 0 and <= 10000 (ticks)")
+    if restart_after is not None:
+        if restart_after < 1:
+            raise ConfigError(f"--restart-after {restart_after}: must be >= 1 (ticks)")
+        if not kills:
+            raise ConfigError(f"--restart-after {restart_after}: restarts the agents of --kill; there is no --kill")
     if delay is not None or jitter:
-        value, start, end = parse_window("--delay", delay or "0")
+        value, start, end = parse_window("--delay", delay or "0", "ticks")
         if value != int(value):
             raise ConfigError(f"--delay {delay!r}: ticks are whole numbers")
-        out.append(_fault("--delay", delay or "0", kind="delay", ticks=int(value), jitter=jitter, start=start, end=end))
+        out.append((f"--delay {delay!r}" if delay is not None else f"--jitter {jitter}",
+                    _fault("--delay", delay or "0", kind="delay", ticks=int(value), jitter=jitter, start=start, end=end)))
     if loss is not None:
-        p, start, end = parse_window("--loss", loss)
+        p, start, end = parse_window("--loss", loss, "a probability")
         if not 0 <= p <= 1:
             raise ConfigError(f"--loss {loss!r}: a probability in [0, 1]")
-        out.append(_fault("--loss", loss, kind="loss", p=p, start=start, end=end))
+        out.append((f"--loss {loss!r}", _fault("--loss", loss, kind="loss", p=p, start=start, end=end)))
     if burst is not None:
-        p, start, end = parse_window("--burst", burst)
+        p, start, end = parse_window("--burst", burst, "the mean loss rate")
         if not 0 < p < 1:
             raise ConfigError(f"--burst {burst!r}: the mean loss rate, in (0, 1)")
         # Gilbert-Elliott with a lossless good state and a lossy bad state; the stationary share of
@@ -78,18 +97,49 @@ def cli_faults(
         # that is possible (p <= 0.8), longer bursts above
         p_bg = min(0.25, 1.0 - p)
         p_gb = min(1.0, p * p_bg / (1.0 - p))
-        out.append(_fault("--burst", burst, kind="burst", p_good_bad=p_gb, p_bad_good=p_bg, loss_bad=1.0, start=start, end=end))
+        out.append((f"--burst {burst!r}", _fault("--burst", burst, kind="burst", p_good_bad=p_gb, p_bad_good=p_bg, loss_bad=1.0, start=start, end=end)))
     for text in partitions:
         try:
             ids, window = text.split("@", 1) if "@" in text else (text, "0")
             start, _, end = window.partition(":")
             agents = [int(a) for a in ids.split(",") if a]
-            out.append(_fault("--partition", text, kind="partition", agents=agents, start=int(start), end=int(end) if end else None))
+            fault = _fault("--partition", text, kind="partition", agents=agents, start=int(start), end=int(end) if end else None)
         except ValueError:
             raise ConfigError(f"--partition {text!r}: expected IDS@START:END, e.g. 1,2@100:200") from None
-    out += [parse_kill(k, restart_after) for k in kills]
-    out += [parse_freeze(f) for f in freezes]
-    return [f.model_dump(mode="json") for f in out]
+        out.append((f"--partition {text!r}", fault))
+    out += [(f"--kill {k!r}", parse_kill(k, restart_after)) for k in kills]
+    out += [(f"--freeze {f!r}", parse_freeze(f)) for f in freezes]
+    if n is not None and k_max is not None:
+        for label, fault in out:
+            problem = impossible(fault, n, k_max)
+            if problem:
+                raise ConfigError(f"{label}: {problem}")
+    return [f.model_dump(mode="json") for _, f in out]
+
+
+def impossible(fault: FaultConfig, n: int, k_max: int) -> str | None:
+    """Why ``fault`` cannot happen in a run of ``n`` agents that ends by tick ``k_max`` (None if it can)."""
+    ids = list(fault.agents) + [i for pair in fault.links or [] for i in pair]
+    if fault.target is not None and fault.target.isdigit():
+        ids.append(int(fault.target))
+    bad = sorted({i for i in ids if not 1 <= i <= n})
+    if bad:
+        return f"{'agent' if len(bad) == 1 else 'agents'} {', '.join(map(str, bad))} not in 1..{n}"
+    if fault.start >= k_max:
+        return f"starts at tick {fault.start}, but the run ends by stop.k_max = {k_max}"
+    if fault.kind == "crash" and fault.restart_after and fault.start + fault.restart_after >= k_max:
+        return (f"the restart {fault.restart_after} ticks after tick {fault.start} would come at or after "
+                f"stop.k_max = {k_max}")
+    return None
+
+
+def describe(fault: FaultConfig) -> str:
+    """A short name for a fault in a message: ``crash 2@100``, ``loss 0.2@0``."""
+    if fault.kind in PROCESS_KINDS:
+        return f"{fault.kind} {fault.target}@{fault.start}"
+    value = {"delay": fault.ticks or fault.ms, "loss": fault.p, "burst": fault.p_good_bad,
+             "partition": ",".join(map(str, fault.agents))}[fault.kind]
+    return f"{fault.kind} {value:g}@{fault.start}" if isinstance(value, float) else f"{fault.kind} {value}@{fault.start}"
 
 
 @dataclass
@@ -145,6 +195,17 @@ class ProcessFaults:
                     self.log("restart", tick, agent=pf.agent)
                     pf.done = True
         self.poll(tick)
+
+    def restart_now(self, agent: int, tick: int) -> bool:
+        """Restart a crashed agent whose restart is due, ahead of its own tick: under lockstep the
+        world holds the clock at the restart tick and asks for it.  False if none is pending."""
+        for pf in self.pending:
+            if pf.fault.kind == "crash" and not pf.done and pf.agent == agent and pf.restart_tick is not None:
+                self.restart_agent(agent)
+                self.log("restart", tick, agent=agent)
+                pf.done = True
+                return True
+        return False
 
     def poll(self, tick: int | None = None) -> None:
         """Resume frozen agents whose time is up (called every tick and while waiting)."""

@@ -52,6 +52,10 @@ class Interrupted(Exception):
     """Ctrl-C or SIGTERM reached the supervisor."""
 
 
+class NotConnected(Exception):
+    """``supervise``: the network or the roles could not be reached; the run never started (exit 3)."""
+
+
 @dataclass
 class Child:
     name: str
@@ -74,6 +78,7 @@ class UpOptions:
     progress: bool = True
     run_id: str | None = None
     attach: Endpoints | None = None  # supervise: join this network, launch nothing
+    force_out: bool = False  # the run directory may hold an earlier run: its files go first
 
 
 @dataclass
@@ -210,9 +215,19 @@ class Supervisor:
             self.agents[a] = child
         self._write_processes()
 
+    def _open_writer(self) -> RunWriter:
+        """The run directory, created now (for ``supervise`` only once every role is up)."""
+        if self.options.force_out:
+            from licm_swarm.supervisor.rundir import clear_run_dir
+
+            clear_run_dir(self.run_dir)
+        self.writer = RunWriter(self.run_dir, self.scenario, mode=f"up/{self.scenario.clock.mode}")
+        return self.writer
+
     def run(self) -> int:
         n = self.form.n
-        writer = self.writer = RunWriter(self.run_dir, self.scenario, mode=f"up/{self.scenario.clock.mode}")
+        attach = self.options.attach is not None
+        writer = None if attach else self._open_writer()
         links = LinkStats(n)
         session = None
         reason, status = "interrupted", {}
@@ -227,29 +242,37 @@ class Supervisor:
             signal.signal(s, interrupt)
         t_up = time.monotonic()
         try:
-            session, child_ep = self._open_network()
+            try:
+                session, child_ep = self._open_network()
+            except zenoh.ZError as exc:
+                raise (NotConnected(str(exc)) if attach else RunAborted(f"zenoh: {exc}")) from None
             self._subscriptions = [  # kept referenced for the whole run
                 session.declare_subscriber(self.keys.telemetry, self._on_sample("telemetry")),
                 session.declare_subscriber(self.keys.status, self._on_sample("status")),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True),
             ]
-            if self.options.attach is None:
+            if writer is not None:
                 self._launch(child_ep)
                 writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=self.hub)
-            else:
-                self._write_processes()
             self._wait_for_tokens()
+            if writer is None:
+                writer = self._open_writer()
+                self._write_processes()
+                self.echo(f"licm-swarm supervise: the world and {n} agents are up; starting the run, recording to {self.run_dir}")
             writer.event("all_up", 0, seconds=round(time.monotonic() - t_up, 3))
             reason, status = self._record(session, writer, links, t_up)
         except Interrupted as exc:
             reason = f"interrupted ({exc})"
-            self.echo(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
+            _err(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
+        except NotConnected as exc:
+            reason = "not connected"
+            _err(f"licm-swarm: error: {exc}")
         except RunAborted as exc:
             reason = f"aborted: {exc}"
-            self.echo(f"licm-swarm: error: {exc}")
+            _err(f"licm-swarm: error: {exc}")
         except zenoh.ZError as exc:
             reason = f"aborted: zenoh: {exc}"
-            self.echo(f"licm-swarm: error: zenoh: {exc}")
+            _err(f"licm-swarm: error: zenoh: {exc}")
         finally:
             # no orphans: whatever happened, every child is stopped before we write the results
             for s in stopping_signals:
@@ -259,6 +282,8 @@ class Supervisor:
             if session is not None:
                 session.close()
         try:
+            if writer is None:  # supervise: the run never started, so there is no run to record
+                return 130 if reason.startswith("interrupted") else 3
             return self._finish(writer, links, reason, status)
         finally:
             for s, h in previous.items():
@@ -271,7 +296,9 @@ class Supervisor:
         start = wire.encode(wire.CtlMsg(cmd="start"))
         session.put(self.keys.ctl, start)
         last_start = time.monotonic()
-        progress = Progress(self.echo, n, self.options.progress)
+        clock = self.scenario.clock
+        progress = Progress(self.echo, n, self.options.progress,
+                            every_ticks=max(1, round(2.0 * clock.rate_hz)) if clock.mode == "realtime" else 100)
         final_tick, reason, status = None, "unknown", {}
         world_gone_at = None
         try:
@@ -320,6 +347,9 @@ class Supervisor:
                         self._detected(msg.kind, "world", extra)
                     elif msg.kind in ("fault_start", "fault_end"):
                         writer.event(msg.kind, extra["tick"], **self.intake.fault_fields(msg))
+                    elif msg.kind == "waiting" and isinstance(extra.get("rejoin"), int):
+                        # lockstep: the world holds the clock at the restart tick until the agent is back
+                        self.faults.restart_now(extra["rejoin"], extra.get("tick") if isinstance(extra.get("tick"), int) else writer.last_tick or 0)
                 elif kind == "token":
                     event = json.loads(payload)
                     agent = self.intake.token(event["key"], event["up"])
@@ -384,7 +414,9 @@ class Supervisor:
         if not metrics["arrived"]:
             self.echo(f"not arrived: {reason}")
         self.echo(f"run directory: {self.run_dir}")
-        return 0 if complete else (130 if reason.startswith("interrupted") else 1)
+        from licm_swarm.cli import exit_code
+
+        return exit_code(metrics)
 
     def _write_processes(self) -> None:
         data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub,
@@ -411,6 +443,11 @@ class Supervisor:
             self._check_children()
             if time.monotonic() > end:
                 missing = sorted(expected - self.watch.tokens)
+                if self.options.attach is not None:
+                    agents = sorted(a for a in map(self.keys.parse_alive_agent, missing) if a is not None)
+                    names = (["world"] if self.keys.alive_world in missing else []) + [f"agent {a}" for a in agents]
+                    raise NotConnected(f"the roles never came up within {self.options.startup_timeout:g} s: no {', '.join(names)} "
+                                       f"on run id {self.run_id!r} (same --run-id and scenario on every role?)")
                 raise RunAborted(f"startup timed out after {self.options.startup_timeout:g} s; missing {missing}")
             try:
                 self.watch.inbox.get(timeout=0.05)
@@ -419,15 +456,25 @@ class Supervisor:
 
 
 class Progress:
-    """Live view: tick, agents alive, formation error, leader distance, loss, rate."""
+    """Live view: tick, agents alive, formation error, leader distance, injected loss, rate.
 
-    def __init__(self, echo: Callable[[str], None], n: int, enabled: bool) -> None:
+    Every figure is one the final summary agrees with: the tick's own state, and the loss the
+    channel model injected so far (a count that only grows; the final ``injected_loss`` is its last
+    value).  Incidental loss is not shown: until the end, broadcasts still in flight (delay,
+    jitter) look lost, so a running count would tell more than the run will.  On a terminal the
+    line is redrawn every 0.2 s; otherwise one line is printed every ``every_ticks`` ticks (100
+    under lockstep, about 2 s of the realtime clock), at ticks that are multiples of it.
+    """
+
+    WIDTH = 80
+
+    def __init__(self, echo: Callable[[str], None], n: int, enabled: bool, tty: bool | None = None, every_ticks: int = 100) -> None:
         self.echo = echo
         self.enabled = enabled
-        self.tty = enabled and sys.stdout.isatty()
-        self.last = 0.0
-        self.t0 = time.monotonic()
-        self.ticks0 = 0
+        self.every = max(1, every_ticks)
+        self.tty = enabled and (sys.stdout.isatty() if tty is None else tty)
+        self.t0 = self.last = time.monotonic()
+        self.last_tick = 0
         self.live = None
         if self.tty:
             from rich.live import Live
@@ -435,31 +482,53 @@ class Progress:
             self.live = Live(auto_refresh=False, transient=False)
             self.live.start()
 
+    def due(self, tick: int, now: float) -> bool:
+        if self.tty:
+            return now - self.last >= 0.2
+        if tick <= 0:
+            return False
+        # ticks 100, 200, ... (or the first tick past one, should one be skipped)
+        return tick // self.every > self.last_tick // self.every
+
+    @classmethod
+    def line(cls, tick: int, alive: int, n: int, err: float, dist: float, injected: int, rate: float) -> str:
+        """At most 79 characters: the last figures go first when they do not fit."""
+        parts = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}",
+                 f"injected loss {injected}", f"{rate:.0f}/s"]
+        while len(parts) > 1 and len("  ".join(parts)) >= cls.WIDTH:
+            parts.pop()
+        return "  ".join(parts)[: cls.WIDTH - 1]
+
     def update(self, tel, form: Formation, links: LinkStats) -> None:  # noqa: ANN001
         if not self.enabled:
             return
         now = time.monotonic()
-        if now - self.last < (0.2 if self.tty else 2.0):
-            return
         rec = tel.record
+        if not self.due(rec.tick, now):
+            return
         err = physics.formation_errors(rec.q, form.offsets, rec.leader, rec.alive)
         dist = float(physics.norm2(rec.q[rec.leader] - form.target))
-        totals = links.totals()
+        injected = int(links.dropped.sum())
         rate = rec.tick / (now - self.t0) if now > self.t0 else 0.0
-        line = (f"tick {rec.tick:5d}  alive {int(rec.alive.sum())}/{len(rec.alive)}  formation err {np.nanmax(err):.3f}  "
-                f"leader->target {dist:.3f}  loss injected {totals['injected_loss']} incidental {totals['incidental_loss']}  "
-                f"{rate:.0f} ticks/s")
-        self.last = now
+        alive = rec.alive
+        finite = err[np.isfinite(err)] if np.size(err) else err
+        line = self.line(rec.tick, int(alive.sum()), len(alive), float(finite.max()) if np.size(finite) else float("nan"),
+                         dist, injected, rate)
+        self.last, self.last_tick = now, rec.tick
         if self.live is not None:
             from rich.text import Text
 
-            self.live.update(Text(line), refresh=True)
+            self.live.update(Text(line, no_wrap=True, overflow="ellipsis"), refresh=True)
         else:
             self.echo(line)
 
     def close(self) -> None:
         if self.live is not None:
             self.live.stop()
+
+
+def _err(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 def run_up(scenario: Scenario, out: Path | None, options: UpOptions) -> int:

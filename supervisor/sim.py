@@ -10,7 +10,7 @@ from licm_swarm.supervisor.results import RunWriter, default_run_dir
 
 
 def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print) -> int:
-    """Run to arrival or k_max; exit code 0 when the run completed (Ctrl-C gives 130)."""
+    """Run to arrival or k_max; exit code 0 when it arrived, 1 when it did not (Ctrl-C gives 130)."""
     run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
     writer = RunWriter(run_dir, scenario, mode="sim")
     writer.event("start", 0, n=scenario.n, engine="in-process")
@@ -25,8 +25,10 @@ def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print
         from licm_swarm.supervisor import plots as plotting
 
         plotting.write_all(run_dir)
-    from licm_swarm.cli import _summary_line
+    from licm_swarm.cli import _summary_line, exit_code
 
     echo(_summary_line(metrics))
+    if not metrics["arrived"]:
+        echo(f"not arrived: {result.reason}")
     echo(f"run directory: {run_dir}")
-    return 0
+    return exit_code(metrics)

@@ -246,6 +246,9 @@ class World:
         self._alive_lock = threading.Lock()
         self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
         self.running = False
+        # lockstep restarts: crash faults with restart_after not yet seen, and agent id -> the tick it is waited for
+        self.restarts = [f for f in scenario.faults if f.kind == "crash" and f.restart_after]
+        self.rejoin_at: dict[int, int] = {}
 
     # -- callbacks (tiny) ------------------------------------------------------------------------
     def _on_ctl(self, sample: zenoh.Sample) -> None:
@@ -302,8 +305,40 @@ class World:
                 self.channel.discard_to(i)
                 self.u_hold[i] = 0.0
                 self.srm_active[i] = False
+                if self.running:
+                    self._expect_restart(agent, tick)
+            if up:
+                self.rejoin_at.pop(agent, None)
             if up != was and self.running:
                 self._status("agent_up" if up else "agent_down", agent=agent, tick=tick, wall=wall)
+
+    def _expect_restart(self, agent: int, tick: int) -> None:
+        """An agent went down: if a crash fault with ``restart_after`` explains it, the lockstep
+        clock will wait for it ``restart_after`` ticks later (see :meth:`_hold_for_rejoin`)."""
+        was_leader = self.alive.copy()
+        was_leader[agent - 1] = True
+        for f in self.restarts:
+            if f.start <= tick and (f.target == str(agent) or (f.target == "leader" and self.leader(was_leader) == agent - 1)):
+                self.restarts.remove(f)
+                self.rejoin_at[agent] = tick + f.restart_after
+                return
+
+    def _hold_for_rejoin(self, tick: int) -> None:
+        """Lockstep: at a restart's tick, time stops until the restarted agent's token is back
+        (bounded by the start-up timeout); ``waiting`` statuses with ``rejoin`` ask the supervisor
+        for the process.  Without this a restart takes longer than the rest of the run."""
+        due = [a for a, t in self.rejoin_at.items() if t <= tick]
+        end = time.monotonic() + self.startup_timeout
+        while due and not self.stop_requested.is_set() and time.monotonic() < end:
+            with self._alive_lock:
+                due = [a for a in due if not self.alive[a - 1]]
+            for a in due:
+                self._status("waiting", rejoin=a, tick=tick)
+            time.sleep(0.02)
+        for a in due:  # not back in time (or the run is stopping): the run goes on without it
+            if not self.stop_requested.is_set():
+                print(f"licm-swarm world: agent {a} did not come back within {self.startup_timeout:g} s", file=sys.stderr)
+            self.rejoin_at.pop(a, None)
 
     # -- sensing -------------------------------------------------------------------------------
     def sensed_obstacles(self, alive: np.ndarray, bodies: np.ndarray) -> dict[int, list[list[float]]]:
@@ -524,6 +559,8 @@ class World:
         history: dict[int, dict] = {}  # tick -> what each receiver was given (for late confirmations)
         broadcasts = self._first_broadcasts(t_start + (0.9 * period if realtime else deadline_s))
         while True:
+            if self.rejoin_at and not realtime:
+                self._hold_for_rejoin(tick)
             t0 = time.monotonic()
             self._apply_membership(tick)
             alive = self.alive.copy()
