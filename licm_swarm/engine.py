@@ -60,7 +60,7 @@ class VelocityHistory:
         if not has.any():
             return has, np.zeros((0, 2))
         q1 = self.q[k][ej[has]]
-        q0 = np.stack([self.q[t][j] for t, j in zip(t0[has].tolist(), ej[has].tolist())])
+        q0 = np.stack(self.q)[t0[has], ej[has]]
         span = (k - t0[has]) * dt
         return has, (q1 - q0) / span[:, None]
 
