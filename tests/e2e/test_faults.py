@@ -29,7 +29,7 @@ def up(run_cli, out, *args):
 def test_measured_loss_per_link_matches_the_configured_probability(run_cli, tmp_path, p):
     out = tmp_path / f"loss{p}"
     code, text = up(run_cli, out, "--shape", "hexagon", "--loss", str(p), "--set", "stop.k_max=300")
-    assert code == 0, text
+    assert code == (0 if metrics(out)["arrived"] else 1), text  # exit 1: completed, not arrived
     m = metrics(out)
     assert m["injected_loss"] > 0 and m["incidental_loss"] == 0  # reported apart; nothing lost by accident
     assert len(m["links"]) == 30
@@ -50,7 +50,7 @@ def test_measured_loss_per_link_matches_the_configured_probability(run_cli, tmp_
 def test_agents_act_on_poses_exactly_d_ticks_old(run_cli, tmp_path):
     out = tmp_path / "delay3"
     code, text = up(run_cli, out, "--shape", "hexagon", "--delay", "3", "--set", "stop.k_max=120")
-    assert code == 0, text
+    assert code == 1, text  # completed at k_max, not arrived
     with np.load(out / "links.npz") as z:
         delivered, age = z["delivered"], z["age"]
     assert delivered[:3].sum() == 0  # nothing can arrive before the first broadcast is 3 ticks old
