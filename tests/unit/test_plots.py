@@ -261,5 +261,5 @@ def test_faults_are_drawn(triangle_run, tmp_path):
 def test_run_without_obstacles(tmp_path):
     scenario = resolve("triangle", overrides=["environment.obstacles=[]", "stop.k_max=40"])
     run_dir = tmp_path / "empty"
-    assert run_sim(scenario, run_dir, plots=True, echo=quiet) == 0
+    assert run_sim(scenario, run_dir, plots=True, echo=quiet) == 1  # k_max: completed, not arrived
     assert_figures(run_dir, [run_dir / name for name in FIGURES])
