@@ -475,6 +475,7 @@ class Progress:
         self.tty = enabled and (sys.stdout.isatty() if tty is None else tty)
         self.t0 = self.last = time.monotonic()
         self.last_tick = 0
+        self.unshown = None
         self.live = None
         if self.tty:
             from rich.live import Live
@@ -505,7 +506,9 @@ class Progress:
         now = time.monotonic()
         rec = tel.record
         if not self.due(rec.tick, now):
+            self.unshown = (tel, form, links)  # a terminal's line ends on the last tick (see close)
             return
+        self.unshown = None
         err = physics.formation_errors(rec.q, form.offsets, rec.leader, rec.alive)
         dist = float(physics.norm2(rec.q[rec.leader] - form.target))
         injected = int(links.dropped.sum())
@@ -524,6 +527,9 @@ class Progress:
 
     def close(self) -> None:
         if self.live is not None:
+            if self.unshown is not None:
+                self.last = 0.0
+                self.update(*self.unshown)
             self.live.stop()
 
 
