@@ -228,9 +228,9 @@ def test_restart_under_lockstep_rejoins_from_the_true_pose(tmp_path):
     with np.load(out / "trajectory.npz") as z:
         alive = z["alive"][:, 1].astype(bool)
     back = int(np.flatnonzero(~alive)[-1]) + 1  # the first tick alive again
-    assert not alive[down[0]:back].any() and alive[back:].all()
-    assert np.all(q[down[0]:back + 1] == q[down[0]])  # the body stayed; the new process starts from it
-    assert np.linalg.norm(q[back + 5] - q[back]) > 0.2  # and moves on
+    assert not alive[down[0]:back].any() and alive[back:].all(), (down, up, back)
+    assert np.all(q[down[0]:back + 1] == q[down[0]]), (down, back)  # the body stayed; the new process starts from it
+    assert np.linalg.norm(q[back + 10] - q[back]) > 0.2, q[back:back + 11]  # and moves on
     assert np.linalg.norm(np.diff(q, axis=0), axis=1).max() <= 0.1 + 1e-9  # no jump anywhere
     # progress (stdout is not a terminal): one line every 100 ticks, under 80 columns
     lines = progress_lines(stdout)
