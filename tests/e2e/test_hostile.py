@@ -89,7 +89,7 @@ def test_garbage_on_every_key_changes_nothing_and_is_counted(start, tmp_path):
     assert m["complete"] and m["arrived"]
     rej = m["rejected"]
     assert rej["world"] and sum(rej["world"].values()) > 0, rej
-    assert rej["agents"] > 0 and rej["supervisor"] > 0, rej
+    assert sum(sum(r.values()) for r in rej["agents"].values()) > 0 and sum(rej["supervisor"].values()) > 0, rej
     assert m["incidental_loss"] == 0
     q_up, q_sim = trajectory(out), trajectory(tmp_path / "sim")
     assert q_up.shape == q_sim.shape and np.max(np.abs(q_up - q_sim)) <= 1e-9
