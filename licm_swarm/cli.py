@@ -114,7 +114,8 @@ def _summary_line(metrics: dict) -> str:
     def fmt(v: object) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)
 
-    keys = ["arrived", "ticks", "final_target_distance", "formation_error_max", "min_obstacle_clearance", "min_agent_separation", "collisions", "srm_triggers"]
+    keys = ["arrived", "ticks", "final_target_distance", "formation_error_max", "transit_formation_error_max",
+            "min_obstacle_clearance", "min_agent_separation", "collisions", "srm_triggers"]
     return "  ".join(f"{k}={fmt(metrics.get(k))}" for k in keys)
 
 
