@@ -179,7 +179,10 @@ class Engine:
         out = licm_commands(inputs, self.srm, self.params)
         u = np.where(self.alive[:, None], out.u, 0.0)
         self.heading = update_heading(self.heading, u)
-        record = TickRecord(self.tick, self.q, u, self.heading, self.alive.copy(), out.srm_active, out.triggered, self.form.leader)
+        # recorded as applied, as the world records it: saturated to v_max by the physics (the
+        # integration below saturates the command itself, as the world's does)
+        applied = np.where(self.alive[:, None], physics.saturate(u, lim.v_max), 0.0)
+        record = TickRecord(self.tick, self.q, applied, self.heading, self.alive.copy(), out.srm_active, out.triggered, self.form.leader)
         self.srm = out.srm
         self.q = physics.step(self.q, u, lim.dt, lim.v_max, self.alive)
         self.tick += 1
