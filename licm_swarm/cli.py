@@ -272,6 +272,10 @@ def up(
     _check_run_id(run_id)
     _check_out(out, force)
     scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze, restart_after, failover)
+    from licm_swarm import feasibility
+
+    for line in feasibility.warnings(scenario):
+        typer.echo(line, err=True)
     code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force))
     raise typer.Exit(code)
 

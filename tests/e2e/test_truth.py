@@ -251,3 +251,16 @@ def test_progress_shows_no_provisional_incidental_loss_and_k_max_exits_1(tmp_pat
     shown = [int(line.split("injected loss ")[1].split()[0]) for line in lines]
     assert shown == sorted(shown) and shown[-1] <= m["injected_loss"]
     assert "not arrived: k_max" in stdout
+
+
+def test_a_delay_beyond_stale_after_is_warned_about_and_the_run_is_not_arrived(run_cli, tmp_path):
+    # every neighbour's pose arrives stale: the followers stop, the leader reaches the target
+    # alone; before, this run said arrived=True with a formation error of 23.7
+    out = tmp_path / "stale"
+    code, stdout, stderr = run_cli(["up", "--shape", "triangle", "--delay", "6", "--set", "stop.k_max=150", "--out", str(out),
+                                    "--quiet", "--no-plots"])
+    assert code == 1, stderr
+    assert "warning: faults[0] (delay from tick 0): a delay of 6 ticks is more than channel.stale_after = 5" in stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] and not m["arrived"] and m["reason"] == "k_max" and m["formation_error_max"] > 1.0
+    assert "arrived=False" in stdout
