@@ -1,0 +1,94 @@
+"""Every role checks that its peers run the same scenario.
+
+Roles started by hand (``licm-swarm world | agent | supervise``, containers) each load their own
+scenario; a world started with ``--shape triangle`` and agents with ``--shape square`` would
+otherwise run to ``k_max`` and call it a run.  Each role answers queries on
+``licm/<run>/scenario/<role>`` with its scenario's *seal* (a digest of the resolved scenario,
+without the ``[zenoh]`` section, which legitimately differs from role to role) and checks the seals
+of the roles it depends on before the first tick; a mismatch is refused with one line naming both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from licm_swarm.config import Scenario, scenario_to_dict
+
+
+@dataclass(frozen=True)
+class ScenarioSeal:
+    """What a role says about its scenario: its role name, the scenario's name and digest."""
+
+    role: str
+    name: str
+    digest: str
+
+    @classmethod
+    def of(cls, scenario: Scenario, role: str) -> ScenarioSeal:
+        data = scenario_to_dict(scenario)
+        data.pop("zenoh", None)
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+        return cls(role, scenario.name, hashlib.sha256(text.encode()).hexdigest()[:16])
+
+    def payload(self) -> bytes:
+        return json.dumps({"role": self.role, "name": self.name, "digest": self.digest}).encode()
+
+    @classmethod
+    def parse(cls, payload: bytes) -> ScenarioSeal | None:
+        """A peer's seal, or None for anything malformed (a hostile reply changes nothing)."""
+        try:
+            data: Any = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            return None
+        if not isinstance(data, dict) or not all(isinstance(data.get(k), str) for k in ("role", "name", "digest")):
+            return None
+        if len(data["role"]) > 64 or len(data["name"]) > 200 or len(data["digest"]) > 64:
+            return None
+        return cls(data["role"], data["name"], data["digest"])
+
+    def mismatch(self, other: ScenarioSeal) -> str | None:
+        """One line naming both when ``other`` runs another scenario, else None."""
+        if other.digest == self.digest:
+            return None
+        return (f"{other.role} runs scenario {other.name!r} (seal {other.digest}) but this {self.role} runs "
+                f"{self.name!r} (seal {self.digest}): start every role with the same --shape/--config/--set")
+
+
+def key(prefix: str, role: str) -> str:
+    """Where ``role`` (``world``, ``supervisor``, ``agent-3``) answers with its seal."""
+    return f"{prefix}/scenario/{role}"
+
+
+def declare(session, prefix: str, seal: ScenarioSeal):  # noqa: ANN001, ANN201 - zenoh.Session, zenoh.Queryable
+    """Answer seal queries for this role for as long as the returned queryable lives."""
+    payload = seal.payload()
+
+    def answer(query) -> None:  # noqa: ANN001 - zenoh.Query
+        query.reply(key(prefix, seal.role), payload)
+
+    return session.declare_queryable(key(prefix, seal.role), answer)
+
+
+def check(session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:  # noqa: ANN001
+    """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer."""
+    problems: dict[str, str] = {}
+    seen: set[str] = set()
+    for role in roles:
+        for reply in session.get(key(prefix, role), timeout=timeout):
+            ok = getattr(reply, "ok", None)
+            if ok is None:
+                continue
+            seal = ScenarioSeal.parse(ok.payload.to_bytes())
+            if seal is None or seal.role != role:
+                continue
+            seen.add(role)
+            line = mine.mismatch(seal)
+            if line:
+                problems[role] = line
+    for role in roles:
+        if role not in seen:
+            problems.setdefault(role, f"{role} did not say which scenario it runs (no answer on {key(prefix, role)} within {timeout:g} s)")
+    return [problems[r] for r in roles if r in problems]
