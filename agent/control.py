@@ -34,6 +34,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from licm_swarm.geometry import clear_goal, norm2, saturate, saturate_one
+from licm_swarm.geometry import norm_one as _norm
+
 FloatArray = np.ndarray
 
 LAWS = ("licm", "paper")
@@ -133,11 +136,6 @@ def scatter_sum(n: int, owner: np.ndarray, rows: FloatArray) -> FloatArray:
     )
 
 
-def norm2(v: FloatArray) -> FloatArray:
-    """Euclidean norm of each row of ``v`` (..., 2), as ``sqrt(x*x + y*y)`` (no hypot: exact IEEE ops)."""
-    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
-
-
 def attraction(q: FloatArray, target: FloatArray, gamma: float) -> FloatArray:
     """Attractive APF force toward the target, eq. (5): ``gamma * (q_t - q)``.
 
@@ -190,51 +188,6 @@ def repulsion(n: int, owner: np.ndarray, q_self: FloatArray, q_source: FloatArra
     rho_safe = np.where(active, rho, 1.0)
     magnitude = np.where(active, k_r * (1.0 / rho_safe - 1.0 / action_range) / (rho_safe * rho_safe), 0.0)
     return scatter_sum(n, owner, away * (magnitude / rho_safe)[:, None])
-
-
-def clear_goal(target: tuple[float, float], sources: list, clearance: float) -> tuple[float, float]:
-    """The point nearest to ``target`` at least ``clearance`` from every source (plain floats).
-
-    ``sources`` are ``(x, y)`` points (obstacles, bodies of dead agents).  Only sources closer than
-    ``2 * clearance`` to the target can matter; when none is closer than ``clearance`` the target
-    itself is returned.  Otherwise the answer lies on the boundary of the union of the disks of
-    radius ``clearance``: either the radial projection of the target onto one circle or a crossing
-    of two circles; the nearest such point outside every disk wins (ties: the first in source
-    order).  A source exactly on the target pushes the goal towards -x.  If the disks enclose the
-    target completely, the target is returned (nothing better exists within reach).
-    """
-    tx, ty = target
-    near = []
-    for sx, sy in sources:
-        d = _norm(tx - sx, ty - sy)
-        if d < 2.0 * clearance:
-            near.append((sx, sy, d))
-    if not any(d < clearance for _, _, d in near):
-        return (tx, ty)
-    candidates = []
-    for sx, sy, d in near:
-        if d > 0.0:
-            candidates.append((sx + clearance * (tx - sx) / d, sy + clearance * (ty - sy) / d))
-        else:
-            candidates.append((sx - clearance, sy))
-    for a in range(len(near)):
-        ax, ay, _ = near[a]
-        for b in range(a + 1, len(near)):
-            bx, by, _ = near[b]
-            d = _norm(bx - ax, by - ay)
-            if 0.0 < d < 2.0 * clearance:
-                half = math.sqrt(clearance * clearance - (d / 2.0) * (d / 2.0))
-                mx, my = (ax + bx) / 2.0, (ay + by) / 2.0
-                px, py = -(by - ay) / d, (bx - ax) / d
-                candidates.append((mx + half * px, my + half * py))
-                candidates.append((mx - half * px, my - half * py))
-    best, best_d = (tx, ty), math.inf
-    for cx, cy in candidates:
-        if all(_norm(cx - sx, cy - sy) >= clearance * (1.0 - 1e-12) for sx, sy, _ in near):
-            d = _norm(cx - tx, cy - ty)
-            if d < best_d:
-                best, best_d = (cx, cy), d
-    return best
 
 
 def velocity_estimate(history: list[tuple[int, float, float]], window: int, dt: float) -> tuple[float, float] | None:
@@ -350,20 +303,6 @@ def stress_response(
     return gamma, SrmState(stuck, hold, direction, anchor, age, repelled), triggered
 
 
-def saturate(u: FloatArray, v_max: float) -> FloatArray:
-    """Scale each row of ``u`` (B, 2) down to speed ``v_max`` if faster.
-
-    A row with a NaN or inf component is dropped whole (zero command: never redirected); rows
-    too large to square are first scaled by their largest component so the direction is kept.
-    """
-    u = np.where(np.isfinite(u).all(axis=1)[:, None], u, 0.0)
-    largest = np.max(np.abs(u), axis=1)
-    u = np.where((largest > 1e150)[:, None], u / np.where(largest > 0, largest, 1.0)[:, None], u)
-    speed = norm2(u)
-    scale = np.where(speed > v_max, v_max / np.where(speed > 0, speed, 1.0), 1.0)
-    return u * scale[:, None]
-
-
 @dataclass(frozen=True)
 class ControlInputs:
     """What a batch of B agents knows at one tick (received information only).
@@ -468,22 +407,6 @@ def _repulsion_one(qx: float, qy: float, sources: list, action_range: float, k_r
         xs.append(ax * factor)
         ys.append(ay * factor)
     return _row_sums(xs, ys)
-
-
-def saturate_one(ux: float, uy: float, v_max: float) -> tuple[float, float]:
-    """:func:`saturate` for one command in plain floats, operation for operation."""
-    if not (math.isfinite(ux) and math.isfinite(uy)):
-        ux = uy = 0.0
-    largest = max(abs(ux), abs(uy))
-    if largest > 1e150:
-        ux, uy = ux / largest, uy / largest
-    speed = _norm(ux, uy)
-    scale = v_max / speed if speed > v_max else 1.0
-    return ux * scale, uy * scale
-
-
-def _norm(x: float, y: float) -> float:
-    return math.sqrt(x * x + y * y)
 
 
 @dataclass(frozen=True)

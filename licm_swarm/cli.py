@@ -101,24 +101,6 @@ def _check_faults_possible(scenario: Scenario, count: int | None = None) -> None
             fail(f"faults[{i}] ({describe(f)}): {problem}")
 
 
-def exit_code(metrics: dict) -> int:
-    """0: completed and arrived; 1: completed but did not arrive (k_max, leader lost, formation apart) or aborted;
-    130: interrupted.  (2: bad input or refused and 3: cannot connect end before a run.)"""
-    reason = str(metrics.get("reason") or "")
-    if reason.startswith("interrupted"):
-        return 130
-    return 0 if metrics.get("complete") and metrics.get("arrived") else 1
-
-
-def _summary_line(metrics: dict) -> str:
-    def fmt(v: object) -> str:
-        return f"{v:.4g}" if isinstance(v, float) else str(v)
-
-    keys = ["arrived", "ticks", "final_target_distance", "formation_error_max", "transit_formation_error_max",
-            "min_obstacle_clearance", "min_agent_separation", "collisions", "srm_triggers"]
-    return "  ".join(f"{k}={fmt(metrics.get(k))}" for k in keys)
-
-
 @app.command()
 def validate(
     file: Annotated[Path, typer.Argument(help="Scenario TOML file to check.")],

@@ -17,10 +17,15 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, clear_goal, licm_commands
+from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import Scenario
+from licm_swarm import geometry
 from licm_swarm.formation import Formation
+from licm_swarm.geometry import leader_goal, stop_reached, update_heading
 from licm_swarm.world import physics
+
+__all__ = ["Engine", "EngineResult", "TickRecord", "VelocityHistory", "ideal_inputs", "leader_goal", "run",
+           "steps_per_second", "stop_reached", "update_heading"]  # the stop rule and headings: licm_swarm.geometry
 
 # k-d tree queries use a slightly larger radius; the exact test is the control law's own.
 _QUERY_SLACK = 1.0 + 1e-9
@@ -84,7 +89,7 @@ def ideal_inputs(
     n = form.n
     # consensus: graph edges whose ends are both alive and within radio range
     ei, ej = form.edge_i, form.edge_j
-    keep = alive[ei] & alive[ej] & physics.within_range(q[ei], q[ej], rho_com)
+    keep = alive[ei] & alive[ej] & geometry.within_range(q[ei], q[ej], rho_com)
     rows = np.flatnonzero(keep)
     ei, ej = ei[keep], ej[keep]
     vel_owner, vel = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
@@ -99,14 +104,14 @@ def ideal_inputs(
         pairs = np.zeros((0, 2), dtype=np.int64)
     ai = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
     aj = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.int64)
-    keep = alive[ai] & alive[aj] & physics.within_range(q[ai], q[aj], rho_com)
+    keep = alive[ai] & alive[aj] & geometry.within_range(q[ai], q[aj], rho_com)
     ai, aj = _sorted_pairs(ai[keep], aj[keep])
     # sensed obstacles within the repulsion's reach
     if obstacle_tree is not None:
         radius = min(params.rho_m, sensing_range) * _QUERY_SLACK
         m = cKDTree(q).sparse_distance_matrix(obstacle_tree, radius, output_type="ndarray")
         oi, oj = _sorted_pairs(m["i"].astype(np.int64), m["j"].astype(np.int64))
-        keep = alive[oi] & physics.within_range(q[oi], form.obstacles[oj], sensing_range)
+        keep = alive[oi] & geometry.within_range(q[oi], form.obstacles[oj], sensing_range)
         oi, oj = oi[keep], oj[keep]
     else:
         oi = oj = np.zeros(0, dtype=np.int64)
@@ -142,12 +147,6 @@ class TickRecord:
     leader: int
 
 
-def update_heading(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Direction of motion where the agent moves, else the previous heading."""
-    moving = (np.abs(u[:, 0]) + np.abs(u[:, 1])) > 1e-12
-    return np.where(moving, np.arctan2(u[:, 1], u[:, 0]), heading)
-
-
 @dataclass
 class EngineResult:
     ticks: int
@@ -181,7 +180,7 @@ class Engine:
         self.heading = update_heading(self.heading, u)
         # recorded as applied, as the world records it: saturated to v_max by the physics (the
         # integration below saturates the command itself, as the world's does)
-        applied = np.where(self.alive[:, None], physics.saturate(u, lim.v_max), 0.0)
+        applied = np.where(self.alive[:, None], geometry.saturate(u, lim.v_max), 0.0)
         record = TickRecord(self.tick, self.q, applied, self.heading, self.alive.copy(), out.srm_active, out.triggered, self.form.leader)
         self.srm = out.srm
         self.q = physics.step(self.q, u, lim.dt, lim.v_max, self.alive)
@@ -203,31 +202,6 @@ class Engine:
         return TickRecord(
             self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm.hold > 0, np.zeros(n, dtype=bool), self.form.leader
         )
-
-
-def leader_goal(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: int) -> np.ndarray:
-    """The point the leader heads for at this tick, worked out from the truth as the leader works
-    it out from what it senses: the target (``paper`` law), or the target moved clear by ``rho_m``
-    of the obstacles and dead bodies within the leader's sensing range (``licm`` law; see
-    :func:`licm_swarm.agent.control.clear_goal`).  The world's and the supervisor's stop rule."""
-    if scenario.control.law == "paper":
-        return form.target
-    bodies = q[~alive]
-    sources = np.concatenate([form.obstacles, bodies]) if len(bodies) else form.obstacles
-    sensed = sources[physics.within_range(sources, q[leader][None, :], scenario.limits.sensing_range)] if len(sources) else sources
-    return np.array(clear_goal((float(form.target[0]), float(form.target[1])), sensed.tolist(), scenario.gains.rho_m))
-
-
-def stop_reached(
-    q: np.ndarray, form: Formation, leader: int, alive: np.ndarray, arrival_tolerance: float, formation_tolerance: float,
-    goal: np.ndarray | None = None,
-) -> bool:
-    """Arrived and settled: the leader within tolerance of its goal (default: the target) and the
-    formation of the live agents within tolerance."""
-    if not physics.arrived(q[leader], form.target if goal is None else goal, arrival_tolerance):
-        return False
-    errors = physics.formation_errors(q, form.offsets, leader, alive)
-    return bool(np.nanmax(errors) <= formation_tolerance) if np.any(alive) else True
 
 
 def run(scenario: Scenario, on_tick: Callable[[TickRecord], None] | None = None, should_stop: Callable[[], bool] | None = None) -> EngineResult:

@@ -5,7 +5,7 @@ same numbers for the same trajectory:
 
 - the formation error of the live agents (``|(q_i - q_leader) - (d_i - d_leader)|``), as the
   per-tick maximum and as the sum of squares with its count (for an rms over agent-ticks);
-- the leader's goal in effect (:func:`licm_swarm.engine.leader_goal`: the target, or with the
+- the leader's goal in effect (:func:`licm_swarm.geometry.leader_goal`: the target, or with the
   ``licm`` law the target moved clear of sensed bodies) and the leader's distance to it;
 - which agents feel the APF repulsion: an obstacle or a dead body within ``rho_m`` (and within
   sensing range), or another live agent within ``rho_a`` (and within radio range) - the
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from licm_swarm import engine
+from licm_swarm import geometry
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
-from licm_swarm.world import physics
+from licm_swarm.geometry import formation_errors_batch as formation_errors
 
 
 @dataclass
@@ -46,15 +46,6 @@ class TickFigures:
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
 
 
-def formation_errors(q: np.ndarray, offsets: np.ndarray, leader: np.ndarray, alive: np.ndarray) -> np.ndarray:
-    """(B, N) per-agent formation error of each tick, NaN for dead agents; ``q`` (B, N, 2), ``leader`` (B,)."""
-    rows = np.arange(len(q))
-    rel_q = q - q[rows, leader][:, None, :]
-    rel_d = offsets[None, :, :] - offsets[leader][:, None, :]
-    err = physics.norm2(rel_q - rel_d)
-    return np.where(alive, err, np.nan)
-
-
 def apf_active(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray) -> np.ndarray:
     """(N,) whether the repulsion acts on each live agent at one tick (see the module docstring)."""
     lim, gains = scenario.limits, scenario.gains
@@ -68,21 +59,21 @@ def apf_active(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.nda
     reach_agent = min(gains.rho_a, lim.rho_com)
     if len(live) * (len(sources) + len(live)) <= 250_000:
         if len(sources):
-            d = physics.norm2(q[live][:, None, :] - sources[None, :, :])
+            d = geometry.norm2(q[live][:, None, :] - sources[None, :, :])
             out[live] |= ((d > 0.0) & (d <= reach_obs)).any(axis=1)
-        d = physics.norm2(q[live][:, None, :] - q[live][None, :, :])
+        d = geometry.norm2(q[live][:, None, :] - q[live][None, :, :])
         out[live] |= ((d > 0.0) & (d <= reach_agent)).any(axis=1)
         return out
     from scipy.spatial import cKDTree
 
     tree = cKDTree(q[live])
     for a, b in tree.query_pairs(reach_agent * (1 + 1e-9)):
-        d = float(physics.norm2(q[live[a]] - q[live[b]]))
+        d = float(geometry.norm2(q[live[a]] - q[live[b]]))
         if 0.0 < d <= reach_agent:
             out[live[a]] = out[live[b]] = True
     if len(sources):
         for a, near in enumerate(cKDTree(sources).query_ball_point(q[live], reach_obs * (1 + 1e-9))):
-            d = physics.norm2(sources[near] - q[live[a]]) if near else np.zeros(0)
+            d = geometry.norm2(sources[near] - q[live[a]]) if near else np.zeros(0)
             out[live[a]] |= bool(((d > 0.0) & (d <= reach_obs)).any())
     return out
 
@@ -96,27 +87,27 @@ def apf_active_batch(scenario: Scenario, form: Formation, q: np.ndarray, alive: 
     lim, gains = scenario.limits, scenario.gains
     reach_obs = min(gains.rho_m, lim.sensing_range)
     reach_agent = min(gains.rho_a, lim.rho_com)
-    d = physics.norm2(q[:, :, None, :] - q[:, None, :, :])  # (B, N, N)
+    d = geometry.norm2(q[:, :, None, :] - q[:, None, :, :])  # (B, N, N)
     near = (d > 0.0) & (d <= reach_agent) & alive[:, None, :]
     body = (d > 0.0) & (d <= reach_obs) & ~alive[:, None, :]  # dead bodies are obstacles (rho_m)
     active = (near | body).any(axis=2)
     if m:
-        d = physics.norm2(q[:, :, None, :] - form.obstacles[None, None, :, :])  # (B, N, M)
+        d = geometry.norm2(q[:, :, None, :] - form.obstacles[None, None, :, :])  # (B, N, M)
         active |= ((d > 0.0) & (d <= reach_obs)).any(axis=2)
     return active & alive
 
 
 def goals(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: np.ndarray) -> np.ndarray:
-    """(B, 2) the leader's goal in effect at each of B ticks (:func:`licm_swarm.engine.leader_goal`)."""
+    """(B, 2) the leader's goal in effect at each of B ticks (:func:`licm_swarm.geometry.leader_goal`)."""
     goal = np.repeat(form.target[None, :], len(q), axis=0)
     if scenario.control.law == "paper" or not len(q):
         return goal
     # the goal can only move where a source lies within 2 rho_m of the target: a static obstacle
     # (then every tick is worked out) or a body (the ticks with a dead agent)
-    static = len(form.obstacles) and bool((physics.norm2(form.obstacles - form.target) < 2.0 * scenario.gains.rho_m).any())
+    static = len(form.obstacles) and bool((geometry.norm2(form.obstacles - form.target) < 2.0 * scenario.gains.rho_m).any())
     rows = range(len(q)) if static else np.flatnonzero((~alive).any(axis=1)).tolist()
     for r in rows:
-        goal[r] = engine.leader_goal(scenario, form, q[r], alive[r], int(leader[r]))
+        goal[r] = geometry.leader_goal(scenario, form, q[r], alive[r], int(leader[r]))
     return goal
 
 
@@ -129,7 +120,7 @@ def tick_figures(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.n
     sq = np.where(alive, err, 0.0) ** 2
     goal = goals(scenario, form, q, alive, leader)
     rows = np.arange(len(q))
-    distance = physics.norm2(q[rows, leader] - goal)
+    distance = geometry.norm2(q[rows, leader] - goal)
     return TickFigures(err_max, sq.sum(axis=1), live.astype(np.int64), goal, distance, apf_active_batch(scenario, form, q, alive))
 
 

@@ -29,11 +29,12 @@ import zenoh
 from licm_swarm import wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
+from licm_swarm.geometry import formation_errors, norm2
+from licm_swarm.outcome import exit_code, summary_line
 from licm_swarm.proc import ENV_SUPERVISED, settle_heap
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
-from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
@@ -408,14 +409,10 @@ class Supervisor:
             from licm_swarm.supervisor import plots
 
             plots.write_all(self.run_dir)
-        from licm_swarm.cli import _summary_line
-
-        self.echo(_summary_line(metrics) + f"  injected_loss={metrics['injected_loss']}  incidental_loss={metrics['incidental_loss']}")
+        self.echo(summary_line(metrics) + f"  injected_loss={metrics['injected_loss']}  incidental_loss={metrics['incidental_loss']}")
         if not metrics["arrived"]:
             self.echo(f"not arrived: {reason}")
         self.echo(f"run directory: {self.run_dir}")
-        from licm_swarm.cli import exit_code
-
         return exit_code(metrics)
 
     def _write_processes(self) -> None:
@@ -509,8 +506,8 @@ class Progress:
             self.unshown = (tel, form, links)  # a terminal's line ends on the last tick (see close)
             return
         self.unshown = None
-        err = physics.formation_errors(rec.q, form.offsets, rec.leader, rec.alive)
-        dist = float(physics.norm2(rec.q[rec.leader] - form.target))
+        err = formation_errors(rec.q, form.offsets, rec.leader, rec.alive)
+        dist = float(norm2(rec.q[rec.leader] - form.target))
         injected = int(links.dropped.sum())
         rate = rec.tick / (now - self.t0) if now > self.t0 else 0.0
         alive = rec.alive

@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from licm_swarm.config import Scenario, load_json
 from licm_swarm.formation import Formation
+from licm_swarm.geometry import formation_errors_batch
 from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
 
 DPI = 130
@@ -100,9 +101,7 @@ def formation_error_series(
     offsets = np.asarray(offsets, dtype=float)
     leader = np.asarray(leader, dtype=np.int64)
     alive = np.asarray(alive, dtype=bool)
-    rel = q - leader_positions(q, leader)[:, None, :]
-    want = offsets[None, :, :] - offsets[leader][:, None, :]
-    err = np.where(alive, np.linalg.norm(rel - want, axis=2), np.nan)
+    err = formation_errors_batch(q, offsets, leader, alive)  # the supervisor's and the world's own error
     live = alive.any(axis=1)
     err_max = np.full(len(q), np.nan)
     err_rms = np.full(len(q), np.nan)

@@ -36,7 +36,8 @@ from scipy.spatial import cKDTree
 from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
 from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
-from licm_swarm.world import physics
+from licm_swarm import geometry
+from licm_swarm.geometry import BatchContacts, batch_contacts
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
 
@@ -249,66 +250,6 @@ def csv_rows(batch: TickBatch, template: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-@dataclass
-class BatchContacts:
-    """Contacts over a batch: closest approaches, and each contact on the tick it began."""
-
-    min_obstacle: float
-    min_agent: float
-    new: list[tuple[int, str, int, int, float]]  # (row, "agent" | "obstacle", i, j, distance), in event order
-    last_obstacle: np.ndarray  # (N, M) bool: contacts at the batch's last tick, carried into the next batch
-    last_agent: np.ndarray  # (P,) bool over the pairs i < j of np.triu_indices(N, 1)
-
-
-def _began(hit: np.ndarray, prev: np.ndarray) -> np.ndarray:
-    """(B, ...) contacts that hold at a row and did not at the row before (``prev`` before row 0)."""
-    new = hit.copy()
-    new[0] &= ~prev
-    new[1:] &= ~hit[:-1]
-    return new
-
-
-def batch_contacts(q: np.ndarray, obstacles: np.ndarray, agent_radius: float, obstacle_radius: float,
-                   prev_obstacle: np.ndarray, prev_agent: np.ndarray) -> BatchContacts:
-    """:func:`physics.proximity`'s brute-force branch over a (B, N, 2) batch of poses.
-
-    Distances are the same IEEE operations as there (``norm2`` of the differences, agent pairs
-    i < j only), so minima and contact distances are bit for bit those of the per-tick computation.
-    A contact is new at a tick where it holds and did not at the tick before (``prev_*``: the tick
-    before the batch).  Per tick, new agent-agent contacts come before agent-obstacle ones, each
-    by (i, j), as the sorted ``("agent" | "obstacle", i, j)`` keys of the per-tick accounting did.
-    """
-    n = q.shape[1]
-    min_obs = min_agent = math.inf
-    found: list[tuple[int, int, str, int, int, float]] = []  # (row, kind order, kind, i, j, distance)
-    last_obs, last_ag = prev_obstacle, prev_agent
-    if len(obstacles):
-        d = physics.norm2(q[:, :, None, :] - obstacles[None, None, :, :])
-        min_obs = float(d.min())
-        hit = d < agent_radius + obstacle_radius
-        if hit.any() or prev_obstacle.any():  # contacts are rare: most batches stop here
-            rows, i, j = np.nonzero(_began(hit, prev_obstacle))
-            found += [(r, 1, "obstacle", a, o, float(d[r, a, o])) for r, a, o in zip(rows.tolist(), i.tolist(), j.tolist())]
-        last_obs = hit[-1]
-    if n > 1:
-        pi, pj = _pairs(n)
-        d = physics.norm2(q[:, pi] - q[:, pj])
-        min_agent = float(d.min())
-        hit = d < 2.0 * agent_radius
-        if hit.any() or prev_agent.any():
-            rows, k = np.nonzero(_began(hit, prev_agent))
-            found += [(r, 0, "agent", int(pi[p]), int(pj[p]), float(d[r, p])) for r, p in zip(rows.tolist(), k.tolist())]
-        last_ag = hit[-1]
-    found.sort(key=lambda c: c[:2])  # stable: (i, j) order stays within a tick and kind
-    return BatchContacts(min_obs, min_agent, [(r, kind, i, j, dist) for r, _, kind, i, j, dist in found], last_obs, last_ag)
-
-
-@functools.lru_cache(maxsize=8)
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Agent pairs i < j in (i, j) order."""
-    return np.triu_indices(n, k=1)
-
-
 class RunWriter:
     """Streams one run to its directory in batches of ticks; :meth:`close` writes the rest and the metrics."""
 
@@ -323,8 +264,8 @@ class RunWriter:
         self.form = Formation.from_scenario(scenario)
         self._obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
         n, m = self.form.n, len(self.form.obstacles)
-        # physics.proximity's own choice: brute force for a few agents, k-d trees beyond
-        self._vectorised_contacts = n * max(n, m) <= 4096
+        # geometry.proximity's own choice: brute force for a few agents, k-d trees beyond
+        self._vectorised_contacts = geometry.brute_force_contacts(n, m)
         self._t0 = time.time()
         _write_json(self.dir / "scenario.json", scenario_to_dict(scenario))
         _write_json(self.dir / "metrics.json", {"complete": False, "mode": mode, "ticks": 0})
@@ -444,11 +385,11 @@ class RunWriter:
                                  self._obstacle_contacts, self._agent_contacts)
             self._obstacle_contacts, self._agent_contacts = out.last_obstacle, out.last_agent
             return out
-        # many agents or obstacles: physics.proximity's k-d trees, tick by tick
+        # many agents or obstacles: geometry.proximity's k-d trees, tick by tick
         min_obs = min_agent = math.inf
         new: list[tuple[int, str, int, int, float]] = []
         for r in range(len(batch.tick)):
-            prox = physics.proximity(batch.q[r], self.form.obstacles, lim.agent_radius, lim.obstacle_radius, self._obstacle_tree)
+            prox = geometry.proximity(batch.q[r], self.form.obstacles, lim.agent_radius, lim.obstacle_radius, self._obstacle_tree)
             min_obs, min_agent = min(min_obs, prox.min_obstacle_distance), min(min_agent, prox.min_agent_distance)
             distance = {("obstacle", i, j): d for i, j, d in prox.obstacle_hits} | {("agent", i, j): d for i, j, d in prox.agent_hits}
             new += [(r, *key, distance[key]) for key in sorted(distance.keys() - self._contacts)]
@@ -494,10 +435,10 @@ class RunWriter:
         self._figures = [fig]
         if t is not None:
             q, leader, alive = t.q[-1], int(t.leader[-1]), t.alive[-1]
-            err = physics.formation_errors(q, self.form.offsets, leader, alive)
+            err = geometry.formation_errors(q, self.form.offsets, leader, alive)
             live_err = err[np.isfinite(err)]
             steps = np.linalg.norm(np.diff(t.q, axis=0), axis=2) if len(t.q) > 1 else np.zeros((0, self.form.n))
-            distance = float(physics.norm2(q[leader] - self.form.target))
+            distance = float(geometry.norm2(q[leader] - self.form.target))
             final = {
                 "ticks": int(t.tick[-1]),
                 "final_target_distance": distance,

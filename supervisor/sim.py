@@ -6,6 +6,7 @@ from pathlib import Path
 
 from licm_swarm import engine
 from licm_swarm.config import Scenario
+from licm_swarm.outcome import exit_code, summary_line
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 
 
@@ -25,9 +26,7 @@ def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print
         from licm_swarm.supervisor import plots as plotting
 
         plotting.write_all(run_dir)
-    from licm_swarm.cli import _summary_line, exit_code
-
-    echo(_summary_line(metrics))
+    echo(summary_line(metrics))
     if not metrics["arrived"]:
         echo(f"not arrived: {result.reason}")
     echo(f"run directory: {run_dir}")

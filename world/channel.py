@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from licm_swarm.agent.control import norm2
+from licm_swarm.geometry import norm2
 
 
 @dataclass(frozen=True)

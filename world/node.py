@@ -38,7 +38,7 @@ import numpy as np
 import zenoh
 from scipy.spatial import cKDTree
 
-from licm_swarm import engine, wire
+from licm_swarm import geometry, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
@@ -353,12 +353,12 @@ class World:
         if len(sources) == 0 or len(live) == 0:
             return out
         if len(live) * len(sources) <= 200_000:
-            close = physics.within_range(self.q[live][:, None, :], sources[None, :, :], r)
+            close = geometry.within_range(self.q[live][:, None, :], sources[None, :, :], r)
             rows, cols = np.nonzero(close)
         else:
             tree = cKDTree(sources)
             pairs = cKDTree(self.q[live]).sparse_distance_matrix(tree, r * (1 + 1e-9), output_type="ndarray")
-            keep = physics.within_range(self.q[live][pairs["i"]], sources[pairs["j"]], r)
+            keep = geometry.within_range(self.q[live][pairs["i"]], sources[pairs["j"]], r)
             order = np.lexsort((pairs["j"][keep], pairs["i"][keep]))
             rows, cols = pairs["i"][keep][order], pairs["j"][keep][order]
         points = sources.tolist()
@@ -600,8 +600,8 @@ class World:
             tick += 1
             if self.stop_requested.is_set():
                 reason = "interrupted"
-            elif engine.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance,
-                                     engine.leader_goal(sc, self.form, self.q, alive, leader)):
+            elif geometry.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance,
+                                     geometry.leader_goal(sc, self.form, self.q, alive, leader)):
                 reason = "arrived"
             elif tick >= sc.stop.k_max:
                 reason = "k_max"
@@ -647,7 +647,7 @@ class World:
         """The telemetry of a finished tick: the deliveries its commands confirmed, the heading, the
         payload.  Built while the agents compute the next tick (called once per tick, in order)."""
         delivered, age = self._confirmations(done.tick, done.cmds, done.alive, done.given)
-        self.heading = engine.update_heading(self.heading, done.u)
+        self.heading = geometry.update_heading(self.heading, done.u)
         return self._telemetry(done.tick, done.leader, done.q, done.u if done.applied is None else done.applied, self.heading, done.alive, done.srm_active, done.triggered,
                                done.result, delivered, age, done.missing, done.tick_s, done.uplink_gaps, done.late_delivered,
                                done.late_broadcasts)

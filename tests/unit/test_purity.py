@@ -13,11 +13,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 FORBIDDEN = {"zenoh", "msgpack", "typer"}
 
-PURE_FILES = [ROOT / "agent" / "control.py", ROOT / "world" / "physics.py"]
+PURE_FILES = [ROOT / "agent" / "control.py", ROOT / "world" / "physics.py", ROOT / "licm_swarm" / "geometry.py"]
 if (ROOT / "world" / "channel.py").exists():
     PURE_FILES.append(ROOT / "world" / "channel.py")
 
-PURE_MODULES = ["licm_swarm.agent.control", "licm_swarm.world.physics"]
+PURE_MODULES = ["licm_swarm.agent.control", "licm_swarm.world.physics", "licm_swarm.geometry"]
 if (ROOT / "world" / "channel.py").exists():
     PURE_MODULES.append("licm_swarm.world.channel")
 
@@ -51,9 +51,46 @@ def test_pure_files_import_no_transport(path):
     assert "numpy" in found  # sanity: the scanner did read the file
 
 
-def test_control_imports_only_numpy_and_stdlib():
-    found = {n.split(".")[0] for n in imported_modules((ROOT / "agent" / "control.py").read_text())}
-    assert found <= {"__future__", "dataclasses", "numpy", "math", "typing", "collections", "functools"}, found
+STDLIB_AND_NUMPY = {"__future__", "dataclasses", "numpy", "math", "typing", "collections", "functools"}
+
+
+def test_control_imports_only_numpy_stdlib_and_the_shared_geometry():
+    found = imported_modules((ROOT / "agent" / "control.py").read_text())
+    assert {n.split(".")[0] for n in found if n != "licm_swarm.geometry"} <= STDLIB_AND_NUMPY, found
+
+
+def _runtime_imports(source: str) -> set[str]:
+    """The modules a file imports outside ``if TYPE_CHECKING:`` blocks."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            node.body = [ast.Pass()]
+    return imported_modules(ast.unparse(tree))
+
+
+def test_geometry_imports_nothing_of_the_project():
+    # the neutral module: agent, world, engine and supervisor import it, never the other way round
+    found = _runtime_imports((ROOT / "licm_swarm" / "geometry.py").read_text())
+    assert {n.split(".")[0] for n in found} <= STDLIB_AND_NUMPY | {"scipy"}, found  # scipy: k-d trees, lazily
+
+
+@pytest.mark.parametrize("path, forbidden", [
+    ("world/physics.py", ("licm_swarm.agent", "licm_swarm.engine", "licm_swarm.supervisor", "licm_swarm.cli")),
+    ("world/channel.py", ("licm_swarm.agent", "licm_swarm.engine", "licm_swarm.supervisor", "licm_swarm.cli")),
+    ("world/node.py", ("licm_swarm.agent", "licm_swarm.engine", "licm_swarm.supervisor", "licm_swarm.cli")),
+    ("agent/node.py", ("licm_swarm.world.node", "licm_swarm.engine", "licm_swarm.supervisor", "licm_swarm.cli")),
+    ("supervisor/launch.py", ("licm_swarm.cli",)),
+    ("supervisor/sim.py", ("licm_swarm.cli",)),
+])
+def test_no_import_runs_backwards(path, forbidden):
+    found = _runtime_imports((ROOT / path).read_text())
+    bad = {n for n in found for f in forbidden if n == f or n.startswith(f + ".")}
+    # ``from licm_swarm import engine`` names the package; its imported names are checked too
+    tree = ast.parse((ROOT / path).read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == "licm_swarm":
+            bad |= {f"licm_swarm.{a.name}" for a in node.names if f"licm_swarm.{a.name}" in forbidden}
+    assert not bad, f"{path} imports {sorted(bad)}"
 
 
 _PROBE = """
