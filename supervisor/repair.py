@@ -1,0 +1,96 @@
+"""``licm-swarm repair RUN``: the metrics of a run whose supervisor could not finish, from its files.
+
+The supervisor streams ``trajectory.csv`` and ``events.jsonl`` as the run goes and writes
+``metrics.json`` (with ``complete: false``) at the start and again at the end.  Killed by SIGKILL
+(or by a machine that went down) it never writes the end, so ``metrics.json`` says ``ticks: 0``
+while the files hold every tick up to the last batch.  Repair replays the streamed ticks through
+the run writer's own code (the same figures as a finished run: final and transit errors,
+clearances, collisions, SRM triggers from the ``srm_trigger`` events) and rewrites ``metrics.json``
+and ``trajectory.npz``; the run stays ``complete: false``, marked ``repaired: true``, and what
+only the supervisor knew (link statistics, process exit codes) stays as it was or absent.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from licm_swarm.config import load_json
+from licm_swarm.engine import TickRecord
+from licm_swarm.supervisor.results import RunWriter, _write_json, load_trajectory, read_events
+
+
+class RepairError(ValueError):
+    """A directory that cannot be repaired, worded as one line."""
+
+
+def needs_repair(run_dir: Path) -> bool:
+    """Whether ``metrics.json`` describes less than the streamed files hold."""
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return (run_dir / "trajectory.csv").exists()
+    if metrics.get("complete"):
+        return False
+    rows = _csv_ticks(run_dir)
+    return rows is not None and rows > int(metrics.get("ticks") or 0)
+
+
+def _csv_ticks(run_dir: Path) -> int | None:
+    """The last complete tick in trajectory.csv (None without rows)."""
+    try:
+        traj = load_trajectory_csv(run_dir)
+    except (OSError, ValueError, KeyError):
+        return None
+    return int(traj.tick[-1]) if len(traj.tick) else None
+
+
+def load_trajectory_csv(run_dir: Path):  # noqa: ANN201 - results.Trajectory
+    """The streamed trajectory, whatever trajectory.npz says (it may be missing or older)."""
+    npz = run_dir / "trajectory.npz"
+    if not npz.exists():
+        return load_trajectory(run_dir)
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(run_dir / "trajectory.csv", Path(tmp) / "trajectory.csv")
+        return load_trajectory(Path(tmp))
+
+
+def repair(run_dir: Path) -> dict[str, Any]:
+    """Recompute ``metrics.json`` and ``trajectory.npz`` from the streamed files; returns the metrics."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "scenario.json").exists() or not (run_dir / "trajectory.csv").exists():
+        raise RepairError(f"{run_dir}: not a run directory (needs scenario.json and trajectory.csv)")
+    scenario = load_json(run_dir / "scenario.json")
+    try:
+        traj = load_trajectory_csv(run_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        raise RepairError(f"{run_dir}: cannot read trajectory.csv: {exc}") from None
+    if len(traj.tick) == 0:
+        raise RepairError(f"{run_dir}: trajectory.csv holds no complete tick")
+    try:
+        old = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        old = {}
+    n = scenario.n
+    triggered = np.zeros((len(traj.tick), n), dtype=bool)
+    row_of = {int(t): r for r, t in enumerate(traj.tick)}
+    for e in read_events(run_dir):
+        if e.get("kind") == "srm_trigger" and isinstance(e.get("agent"), int) and 1 <= e["agent"] <= n and e.get("tick") in row_of:
+            triggered[row_of[e["tick"]], e["agent"] - 1] = True
+    with tempfile.TemporaryDirectory(prefix="licm-repair-") as tmp:
+        writer = RunWriter(Path(tmp) / "run", scenario, mode=str(old.get("mode", "up")))
+        for r, tick in enumerate(traj.tick):
+            writer.record(TickRecord(int(tick), traj.q[r], traj.u[r], traj.heading[r], traj.alive[r], traj.srm_active[r],
+                                     triggered[r], int(traj.leader[r])))
+        reason = str(old.get("reason") or "supervisor lost: metrics recomputed from the streamed files")
+        metrics = writer.close(complete=False, reason=reason)
+        shutil.copy(Path(tmp) / "run" / "trajectory.npz", run_dir / "trajectory.npz")
+    metrics.pop("wall_time_s", None)
+    merged = {**old, **metrics, "complete": False, "repaired": True}
+    _write_json(run_dir / "metrics.json", merged)
+    return merged
