@@ -169,12 +169,20 @@ def choose_scenes(
         nearest = int(np.argmin(d)) if np.isfinite(d).any() else k // 2
         return Scene(f"{tag} {what}: no encounter (nearest approach)", nearest, False)
 
-    return [
+    scenes = [
         Scene("(a) start", 0, True),
         encounter(lead_d, "leader", "(b)"),
         encounter(foll_d, "follower", "(c)"),
         Scene("(d) arrival" if arrived else "(d) end (target not reached)", k - 1, arrived),
     ]
+    # an encounter that did not happen (a short or partial run) must not repeat another panel:
+    # show the run at a third and two thirds of its length instead, and say so
+    for i, third in ((1, k // 3), (2, (2 * k) // 3)):
+        sc = scenes[i]
+        if not sc.happened and any(sc.index == other.index for j, other in enumerate(scenes) if j != i):
+            who = "leader" if i == 1 else "follower"
+            scenes[i] = Scene(f"{sc.title.split(' ')[0]} {who}: no obstacle met yet", third, False)
+    return scenes
 
 
 def outline_indices(q: np.ndarray, leader: np.ndarray, count: int = 6) -> list[int]:
@@ -525,15 +533,26 @@ def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray],
            ylim: tuple[float, float]) -> None:
     row, centre = zoom
     half = 2.2 * run.rho_m
-    # paths, and the obstacles (weighted: the inset must not hide one) compete for the corners
-    busy = np.vstack([run.traj.q[::3].reshape(-1, 2), np.repeat(run.form.obstacles.reshape(-1, 2), 25, axis=0)])
-    corner, crowded = emptiest_corner(busy, xlim, ylim)
+    # paths, and the obstacles with their action circles (weighted: the inset must not hide any
+    # part of one) compete for the corners
+    ring = np.stack([np.cos(np.linspace(0, 2 * np.pi, 16, endpoint=False)), np.sin(np.linspace(0, 2 * np.pi, 16, endpoint=False))], axis=1)
+    obstacles = run.form.obstacles.reshape(-1, 2)
+    circles = (obstacles[:, None, :] + run.rho_m * ring[None, :, :]).reshape(-1, 2)
+    busy = np.vstack([run.traj.q[::3].reshape(-1, 2), np.repeat(obstacles, 25, axis=0), np.repeat(circles, 25, axis=0)])
+    size = 0.34
+    # the corner box the inset takes, with its tick labels and a margin
+    corner, crowded = emptiest_corner(busy, xlim, ylim, frac=0.075 + size + 0.03)
     if crowded > 0.02:  # no free corner: an inset would hide part of the paths
         return
-    size = 0.34
+    # room for the inset's title above it (in axes fractions: a short axes needs more of its height)
+    fig = ax.get_figure()
+    height_pt = ax.get_position().height * fig.get_size_inches()[1] * 72.0 if fig is not None else 300.0
+    title_room = 16.0 / max(height_pt, 1.0)
     # leave room for the inset's own tick labels (left and below it) inside the main axes
     x0 = 0.075 if "left" in corner else 0.985 - size
-    y0 = 0.07 if "lower" in corner else 0.955 - size
+    y0 = 0.07 if "lower" in corner else 0.985 - title_room - size
+    if y0 < 0.07:  # the axes is too short for an inset with its title inside it
+        return
     axins = ax.inset_axes([x0, y0, size, size])
     _draw_obstacles(axins, run, size=40)
     _paths(axins, run, colors, lw=1.1, labels=False)

@@ -102,8 +102,11 @@ def test_dead_agents_do_not_meet_obstacles():
 def test_scenes_without_obstacles_and_not_arrived():
     q, leader, alive = hand_trajectory()
     scenes = plots.choose_scenes(q, leader, alive, np.zeros((0, 2)), rho_m=1.0, arrived=False)
-    assert [s.index for s in scenes] == [0, K // 2, K // 2, K - 1]
+    # no encounter to show: panels (b) and (c) do not repeat each other (or the start / end), they
+    # show the run at a third and two thirds of its length and say so
+    assert [s.index for s in scenes] == [0, K // 3, (2 * K) // 3, K - 1]
     assert [s.happened for s in scenes] == [True, False, False, False]
+    assert "no obstacle met yet" in scenes[1].title and "no obstacle met yet" in scenes[2].title
     assert "not reached" in scenes[3].title
 
 
