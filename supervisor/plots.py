@@ -177,9 +177,10 @@ def choose_scenes(
     ]
     # an encounter that did not happen (a short or partial run) must not repeat another panel:
     # show the run at a third and two thirds of its length instead, and say so
+    chosen = [sc.index for sc in scenes]
     for i, third in ((1, k // 3), (2, (2 * k) // 3)):
         sc = scenes[i]
-        if not sc.happened and any(sc.index == other.index for j, other in enumerate(scenes) if j != i):
+        if not sc.happened and chosen.count(sc.index) > 1:
             who = "leader" if i == 1 else "follower"
             scenes[i] = Scene(f"{sc.title.split(' ')[0]} {who}: no obstacle met yet", third, False)
     return scenes
