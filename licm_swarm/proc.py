@@ -1,12 +1,18 @@
-"""Process hygiene for children of the supervisor: die with the parent, leave Ctrl-C to it."""
+"""Process hygiene: children of the supervisor die with their parent and leave Ctrl-C to it; the
+supervisor, the benchmark and the tests stop, kill and reap their children with one helper
+(:func:`stop_processes`, :func:`kill_process_group`), and tell a live process from a zombie."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import os
-import time
 import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Sequence
 
 ENV_SUPERVISED = "LICM_SUPERVISED_BY"  # the supervisor's pid, set in each child's environment
 _PR_SET_PDEATHSIG = 1
@@ -52,7 +58,7 @@ class GcPauses:
         self.max_s = 0.0
         self._t0 = 0.0
 
-    def _callback(self, phase: str, info: dict) -> None:
+    def _callback(self, phase: str, info: dict[str, Any]) -> None:
         if phase == "start":
             self._t0 = time.perf_counter()
         else:
@@ -70,3 +76,61 @@ class GcPauses:
 
     def summary(self) -> dict[str, float]:
         return {"collections": self.count, "total_ms": round(self.total_s * 1e3, 3), "max_ms": round(self.max_s * 1e3, 3)}
+
+
+# --- stopping children -----------------------------------------------------------------------
+
+# (signal, seconds to wait for the processes to end after it); None: only wait (they were asked to stop)
+Escalation = Sequence[tuple["signal.Signals | None", float]]
+
+
+def _send(popen: subprocess.Popen, sig: int, group: bool) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        if group:
+            os.killpg(popen.pid, sig)
+        else:
+            popen.send_signal(sig)
+
+
+def stop_processes(popens: Sequence[subprocess.Popen], steps: Escalation, group: bool = False) -> None:
+    """Stop ``popens`` step by step: at each ``(signal, wait)`` send ``signal`` (None: nothing) to
+    those still running, then wait up to ``wait`` seconds for them to end; every one that ended is
+    reaped.  With ``group`` (children started with ``start_new_session=True``) each signal goes to
+    the child's whole process group, and a final SIGKILL goes to every group even where the
+    leader has ended (its own children may live on in the group)."""
+    for sig, wait in steps:
+        running = [p for p in popens if p.poll() is None]
+        last_kill = group and sig == signal.SIGKILL
+        if not running and not last_kill:
+            return
+        if sig is not None:
+            for p in popens if last_kill else running:
+                _send(p, sig, group)
+        end = time.monotonic() + wait
+        for p in running:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=max(0.0, end - time.monotonic()))
+
+
+def kill_process_group(popen: subprocess.Popen, timeout: float = 10.0) -> None:
+    """SIGKILL the process group of ``popen`` (started with ``start_new_session=True``) and reap its leader."""
+    stop_processes([popen], [(signal.SIGKILL, timeout)], group=True)
+
+
+def pid_alive(pid: int) -> bool:
+    """True while ``pid`` exists and is not a zombie (a zombie still answers ``kill(pid, 0)``)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def wait_gone(pid: int, timeout: float) -> bool:
+    """Wait until ``pid`` is gone (or a zombie); False if it is still there after ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while pid_alive(pid):
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True

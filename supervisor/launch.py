@@ -31,7 +31,7 @@ from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
 from licm_swarm.outcome import exit_code, summary_line
-from licm_swarm.proc import ENV_SUPERVISED, settle_heap
+from licm_swarm.proc import ENV_SUPERVISED, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
@@ -114,22 +114,7 @@ def stop_children(children: list[Child], session: zenoh.Session | None, keys: wi
             session.put(keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
         except zenoh.ZError:
             pass
-    for sig, wait in ((None, grace), (signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
-        alive = [c for c in children if c.popen.poll() is None]
-        if not alive:
-            return
-        if sig is not None:
-            for c in alive:
-                try:
-                    c.popen.send_signal(sig)
-                except ProcessLookupError:
-                    pass
-        end = time.monotonic() + wait
-        for c in alive:
-            try:
-                c.popen.wait(timeout=max(0.0, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
+    stop_processes([c.popen for c in children], [(None, grace), (signal.SIGTERM, grace), (signal.SIGKILL, 5.0)])
 
 
 class Supervisor:

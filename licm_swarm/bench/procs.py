@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import IO, Iterator, Sequence
 
+from licm_swarm.proc import pid_alive, stop_processes, wait_gone
+
 PYTHON = sys.executable
+__all__ = ["Group", "group", "pid_alive", "proc_status", "wait_gone"]
 
 
 class Group:
@@ -39,23 +40,7 @@ class Group:
 
     def close(self, grace: float = 0.0) -> None:
         """SIGTERM (after ``grace`` seconds of letting them end by themselves), then SIGKILL each group."""
-        if grace > 0:
-            end = time.monotonic() + grace
-            for p in self.popens:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    p.wait(timeout=max(0.0, end - time.monotonic()))
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            for p in self.popens:
-                if p.poll() is None or sig == signal.SIGKILL:
-                    kill_group(p.pid, sig)
-            if sig == signal.SIGTERM:
-                end = time.monotonic() + 1.0
-                for p in self.popens:
-                    with contextlib.suppress(subprocess.TimeoutExpired):
-                        p.wait(timeout=max(0.0, end - time.monotonic()))
-        for p in self.popens:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=5.0)
+        stop_processes(self.popens, [(None, grace), (signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)], group=True)
         for pid in self.pids:  # adopted grandchildren live in the child's group, killed above
             wait_gone(pid, 5.0)
 
@@ -70,29 +55,6 @@ def group() -> Iterator[Group]:
         yield g
     finally:
         g.close()
-
-
-def kill_group(pgid: int, sig: int) -> None:
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(pgid, sig)
-
-
-def pid_alive(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state not in ("Z", "X")
-
-
-def wait_gone(pid: int, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while pid_alive(pid):
-        if time.monotonic() > end:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def proc_status(pid: int) -> dict[str, int]:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -13,19 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from licm_swarm.proc import kill_process_group, pid_alive
+
+__all__ = ["CLI", "Proc", "kill_process_group", "pid_alive", "read_json", "trajectory", "wait_for"]
+
 CLI = [sys.executable, "-m", "licm_swarm.cli"]
-
-
-def kill_process_group(popen: subprocess.Popen) -> None:
-    """SIGKILL the process group a test started (``start_new_session=True``) and reap its leader."""
-    try:
-        os.killpg(popen.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    try:
-        popen.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        pass
 
 
 class Proc:
@@ -69,19 +59,6 @@ def run_cli(start):
         return start(args).wait(timeout)
 
     return _run
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie still answers kill(0); read its state
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def wait_for(predicate, timeout: float, interval: float = 0.05):
