@@ -397,59 +397,124 @@ def sweep(
     agents: AgentsOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    loss: Annotated[str, typer.Option("--loss", help="Comma-separated loss probabilities.")] = "0",
-    delay: Annotated[str, typer.Option("--delay", help="Comma-separated delays in ticks.")] = "0",
+    grid: Annotated[Optional[list[str]], typer.Option("--grid", help="Sweep a scenario key: KEY=V1,V2,... (repeatable; values read like --set values).")] = None,
+    loss: Annotated[Optional[str], typer.Option("--loss", help="Comma-separated loss probabilities (sweeps channel.loss; --engine up).")] = None,
+    delay: Annotated[Optional[str], typer.Option("--delay", help="Comma-separated delays in ticks (sweeps channel.delay; --engine up).")] = None,
+    repeats: Annotated[int, typer.Option("--repeats", "-r", help="Runs per cell; run r has seed = base seed + r.")] = 1,
+    engine: Annotated[str, typer.Option("--engine", help="up: the emulator (processes over Zenoh); sim: the in-process engine (laws, gains).")] = "up",
+    jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", help="Runs at once (default: the cores).")] = None,
+    parallel: Annotated[Optional[int], typer.Option("--parallel", hidden=True, help="Old name of --jobs (0: the cores).")] = None,
     out: OutOpt = None,
-    parallel: Annotated[int, typer.Option("--parallel", "-j", help="Cells run at once (default: cores).")] = 0,
+    plots: PlotOpt = True,
+    progress: Annotated[bool, typer.Option("--progress/--quiet", help="Progress bar with ETA.")] = True,
     force: ForceOpt = False,
 ) -> None:
-    """Run a loss x delay grid through the emulator; write sweep.csv and heatmaps."""
-    from licm_swarm.supervisor.sweep import parse_grid, run_sweep
+    """A study: a grid of runs over any scenario keys, with repeats; writes sweep.csv, sweep_cells.csv and figures.
 
-    if parallel < 0:
-        fail(f"--parallel {parallel}: cells at once, >= 1 (0: as many as cores)")
-    _check_out(out, force)
-    scenario = load_scenario(shape, config, agents, set_)
+    Re-running the same command on the same --out resumes it: finished runs are not run again.
+    Exit codes: 0 every run completed, 1 some run did not complete, 2 bad input, 130 interrupted."""
+    import os
+
+    from licm_swarm.scenarios import resolve
+    from licm_swarm.supervisor import sweep as sw
+
+    if engine not in ("up", "sim"):
+        fail(f"--engine {engine}: use up or sim")
+    for flag, value in (("--jobs", jobs), ("--parallel", parallel)):
+        if value is not None and value < (1 if flag == "--jobs" else 0):
+            fail(f"{flag} {value}: runs at once, >= 1" + (" (0: as many as cores)" if flag == "--parallel" else ""))
+    if not 1 <= repeats <= 10_000:
+        fail(f"--repeats {repeats}: runs per cell, >= 1")
+    axes = []
     try:
-        losses, delays = parse_grid("--loss", loss, float, upper=1.0), parse_grid("--delay", delay, int)
+        for text in grid or []:
+            axes.append(sw.parse_grid_flag(text))
+        for flag, text, key, kind, upper in (("--loss", loss, "channel.loss", float, 1.0), ("--delay", delay, "channel.delay", int, float("inf"))):
+            if text is not None:
+                axes.append(sw.Axis(key, tuple(sw.parse_grid(flag, text, kind, upper=upper)), f"{flag} {text}"))
     except ConfigError as exc:
         fail(str(exc))
-    _replace_out(out, force)
-    raise typer.Exit(run_sweep(scenario, losses, delays, out, parallel))
+    if engine == "sim":
+        for a in axes:
+            if a.flag.startswith(("--loss", "--delay")):
+                fail(f"{a.flag}: --engine sim (the in-process engine) has an ideal channel; sweep {a.key} with --engine up")
+    load_scenario(shape, config, agents, set_)  # the base scenario: a bad --set names itself
+    source = {"shape": shape, "config": str(config.absolute()) if config is not None else None, "agents": agents}
+    try:
+        study = sw.plan(source, list(set_ or []), axes, repeats, engine,
+                        lambda overrides: resolve(shape=shape, config=config, agents=agents, overrides=overrides))
+    except ConfigError as exc:
+        fail(str(exc))
+    resume = out is not None and (out / sw.SWEEP_FILE).is_file() and not force
+    if resume:
+        try:
+            old = sw.load_study(out)
+        except ConfigError as exc:
+            fail(f"--out {out}: {exc}")
+        mine = study.to_json()
+        if any(old.get(k) != mine[k] for k in ("source", "overrides", "engine")):
+            fail(f"--out {out}: holds another sweep (other scenario, --set or --engine); use --force to replace it, or another directory")
+    else:
+        _check_out(out, force)
+        if force and out is not None:
+            _replace_out(out, force)
+            for name in (sw.SWEEP_FILE, "sweep_cells.csv"):
+                (out / name).unlink(missing_ok=True)
+    root = out if out is not None else _default_dir(f"sweep-{study.name}")
+    n_jobs = jobs or parallel or (os.cpu_count() or 1)
+    raise typer.Exit(sw.run_sweep(study, root, n_jobs, progress=progress, plots=plots))
+
+
+def _default_dir(name: str) -> Path:
+    from licm_swarm.supervisor.results import default_run_dir
+
+    return default_run_dir(name)
 
 
 @app.command()
-def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory.")]) -> None:
-    """(Re)draw the figures of a run directory."""
+def compare(
+    dirs: Annotated[list[Path], typer.Argument(help="Run directories and/or sweep directories.")],
+    out: Annotated[Path, typer.Option("--out", help="Where compare.csv and the figures go (new, empty, or an earlier comparison).")],
+    label: Annotated[Optional[list[str]], typer.Option("--label", help="A name per directory, in order (default: the directory's name).")] = None,
+) -> None:
+    """Compare runs and sweeps side by side: a table (printed and compare.csv) and figures.
+
+    A run directory is one entry; a sweep is one entry per cell (mean and 95 % CI over its repeats).
+    Exit codes: 0 written, 2 bad input (not a run or sweep directory, a bad --out)."""
+    from licm_swarm.supervisor import compare as cmp
+
+    if label and len(label) != len(dirs):
+        fail(f"--label: {len(label)} labels for {len(dirs)} directories; give one per directory or none")
+    try:
+        cmp.check_out(out, dirs)
+        entries = cmp.load_entries(dirs, label)
+    except ConfigError as exc:
+        fail(str(exc))
+    for line in cmp.write_comparison(entries, out):
+        typer.echo(line)
+
+
+@app.command()
+def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory or a sweep directory.")]) -> None:
+    """(Re)draw the figures of a run directory or of a sweep."""
     from licm_swarm.supervisor import plots
 
+    if (run_dir / "sweep.json").is_file():
+        from licm_swarm.supervisor import studyplots
+
+        try:
+            for path in studyplots.sweep_figures(run_dir):
+                typer.echo(str(path))
+        except (OSError, ValueError, KeyError, ConfigError) as exc:
+            fail(f"{run_dir}: cannot plot the sweep: {exc}")
+        return
     if not (run_dir / "scenario.json").exists():
         fail(f"{run_dir}: not a run directory (no scenario.json)")
-    from licm_swarm.supervisor import repair as repairing
-
-    if repairing.needs_repair(run_dir):  # a supervisor that could not finish: the metrics first
-        _repair(run_dir)
     try:
         for path in plots.write_all(run_dir):
             typer.echo(str(path))
     except (OSError, ValueError, KeyError) as exc:
         fail(f"{run_dir}: cannot plot: {exc}")
-
-
-def _repair(run_dir: Path) -> None:
-    from licm_swarm.supervisor import repair as repairing
-
-    try:
-        m = repairing.repair(run_dir)
-    except repairing.RepairError as exc:
-        fail(str(exc))
-    typer.echo(f"{run_dir}: metrics.json recomputed from the streamed files: {m['ticks']} ticks, not complete (repaired)")
-
-
-@app.command()
-def repair(run_dir: Annotated[Path, typer.Argument(help="A run directory whose supervisor could not finish.")]) -> None:
-    """Recompute metrics.json and trajectory.npz of a partial run from its streamed CSV and events."""
-    _repair(run_dir)
 
 
 @app.command()

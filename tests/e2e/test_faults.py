@@ -184,8 +184,8 @@ def test_sweep_grid_completes_and_renders(run_cli, tmp_path):
                                     "--set", "stop.k_max=400", "--out", str(out)], timeout=400)
     assert code == 0, stderr
     rows = (out / "sweep.csv").read_text().splitlines()
-    assert rows[0].startswith("loss,delay,complete") and len(rows) == 10
-    assert all(r.split(",")[2] == "True" for r in rows[1:])
+    assert rows[0].startswith("run,cell,repeat,seed,channel.loss,channel.delay,complete") and len(rows) == 10
+    assert all(r.split(",")[6] == "True" for r in rows[1:])
     assert (out / "sweep.png").stat().st_size > 20_000
     cells = [p for p in out.iterdir() if p.is_dir()]
     assert len(cells) == 9 and all((c / "metrics.json").exists() for c in cells)
