@@ -245,6 +245,10 @@ def up(
     run_id: RunIdOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
+    listen: Annotated[Optional[list[str]], typer.Option("--listen", help="Also listen here for outside sessions, e.g. tcp/127.0.0.1:7447 (default: the scenario's zenoh.listen).")] = None,
+    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="The hub also connects here, e.g. an outside router (default: the scenario's zenoh.connect).")] = None,
+    wait_for: Annotated[int, typer.Option("--wait-for", help="Hold the first tick until N outside sessions have declared a liveliness token under licm/<run-id>/observer/ (docs/protocol.md).")] = 0,
+    wait_for_timeout: Annotated[float, typer.Option("--wait-for-timeout", help="Seconds --wait-for waits (then the run is aborted).")] = 300.0,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
@@ -258,8 +262,35 @@ def up(
 
     for line in feasibility.warnings(scenario):
         typer.echo(line, err=True)
-    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force))
+    outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)
+    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force, **outside))
     raise typer.Exit(code)
+
+
+def _up_network(scenario: Scenario, listen: list[str] | None, connect: list[str] | None, wait_for: int, timeout: float) -> dict:
+    """``up``'s outside network: --listen / --connect (else the scenario's zenoh.listen / zenoh.connect), the
+    --wait-for barrier; what ``up`` does not use of [zenoh] is warned about, not silently dropped."""
+    from licm_swarm import zsession
+
+    if not 0 <= wait_for <= 10_000:
+        fail(f"--wait-for {wait_for}: a number of outside sessions, >= 0")
+    if not 0 < timeout <= 86_400:
+        fail(f"--wait-for-timeout {timeout:g}: seconds, > 0")
+    chosen = {}
+    for flag, values, key in (("--listen", listen, "zenoh.listen"), ("--connect", connect, "zenoh.connect")):
+        given = [(f"{flag} {v}", v) for v in values] if values else [(f"{key}: {v}", v) for v in getattr(scenario.zenoh, key.split(".")[1])]
+        for label, v in given:
+            problem = zsession.endpoint_problem(v, listening=flag == "--listen")
+            if problem:
+                fail(f"{label}: {problem}")
+        chosen[flag] = tuple(v for _, v in given)
+    if scenario.zenoh.mode != "peer":
+        typer.echo(f"licm-swarm up: warning: zenoh.mode={scenario.zenoh.mode} is not used by up (it sets every process's mode "
+                   "itself, see --topology); it applies to roles started by hand", err=True)
+    if scenario.zenoh.multicast_scouting:
+        typer.echo("licm-swarm up: warning: zenoh.multicast_scouting=true is not used by up (its processes find each other "
+                   "through the hub's endpoint); it applies to roles started by hand", err=True)
+    return {"listen": chosen["--listen"], "connect": chosen["--connect"], "wait_for": wait_for, "wait_for_timeout": timeout}
 
 
 @app.command()

@@ -80,6 +80,10 @@ class UpOptions:
     run_id: str | None = None
     attach: Endpoints | None = None  # supervise: join this network, launch nothing
     force_out: bool = False  # the run directory may hold an earlier run: its files go first
+    listen: tuple[str, ...] = ()  # up: outside sessions attach here (besides the children's loopback hub)
+    connect: tuple[str, ...] = ()  # up: the hub also connects here (e.g. an outside router)
+    wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
+    wait_for_timeout: float = 300.0
 
 
 @dataclass
@@ -138,6 +142,7 @@ class Supervisor:
         self.child_args: list[str] = []
         self.writer: RunWriter | None = None
         self.detections: list[dict[str, Any]] = []
+        self.observers: set[str] = set()  # outside sessions' liveliness tokens (--wait-for)
         self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
 
     # -- callbacks (tiny: they only queue) ---------------------------------------------------------
@@ -186,7 +191,15 @@ class Supervisor:
         host = self.options.host
         self.hub = f"tcp/{host}:{free_port(host)}"
         router = self.options.topology == "router"
-        hub_ep = Endpoints(mode="router" if router else "peer", listen=(self.hub,))
+        outside = tuple(_bind_free_port(e) for e in self.options.listen)
+        hub_ep = Endpoints(mode="router" if router else "peer", listen=(self.hub, *outside), connect=self.options.connect)
+        if outside or self.options.connect or self.options.wait_for:
+            where = f"outside sessions attach at {', '.join(outside)} (Zenoh client mode)" if outside else "no --listen endpoint"
+            if self.options.connect:
+                where += f"; the hub connects to {', '.join(self.options.connect)}"
+            barrier = (f"; the first tick waits for {self.options.wait_for} liveliness token(s) under {self.keys.prefix}/observer/* "
+                       f"(up to {self.options.wait_for_timeout:g} s)" if self.options.wait_for else "")
+            _err(f"licm-swarm up: {where}; run id {self.run_id}, keys {self.keys.prefix}/**{barrier}")
         child_ep = Endpoints(mode="client" if router else "peer", connect=(self.hub,), listen=() if router else (f"tcp/{host}:0",))
         return open_session(hub_ep), child_ep
 
@@ -194,7 +207,9 @@ class Supervisor:
         log_dir = self.run_dir / "logs"
         log_dir.mkdir(exist_ok=True)
         self.child_args = ["--scenario", str(self.run_dir / "scenario.json"), "--run-id", self.run_id, *child_ep.to_args()]
-        self.children.append(spawn("world", "licm_swarm.world.node", self.child_args, log_dir))
+        # the world waits for the start only so long: a --wait-for barrier needs it to wait longer
+        hold = ["--startup-timeout", f"{self.options.startup_timeout + self.options.wait_for_timeout:g}"] if self.options.wait_for else []
+        self.children.append(spawn("world", "licm_swarm.world.node", [*self.child_args, *hold], log_dir))
         for a in range(1, self.form.n + 1):
             child = spawn(f"agent-{a}", "licm_swarm.agent.node", [*self.child_args, "--id", str(a)], log_dir, a)
             self.children.append(child)
@@ -236,11 +251,13 @@ class Supervisor:
                 session.declare_subscriber(self.keys.telemetry, self._on_sample("telemetry")),
                 session.declare_subscriber(self.keys.status, self._on_sample("status")),
                 session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True),
+                session.liveliness().declare_subscriber(f"{self.keys.prefix}/observer/**", self._on_observer, history=True),
             ]
             if writer is not None:
                 self._launch(child_ep)
                 writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=self.hub)
             self._wait_for_tokens()
+            self._wait_for_observers(writer)
             if writer is None:
                 writer = self._open_writer()
                 self._write_processes()
@@ -418,6 +435,26 @@ class Supervisor:
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-1:] if c.log_path.exists() else []
                 raise RunAborted(f"{c.name} (pid {c.pid}) exited with code {code}" + (f": {tail[0]}" if tail else ""))
 
+    def _on_observer(self, sample: zenoh.Sample) -> None:
+        (self.observers.add if sample.kind == zenoh.SampleKind.PUT else self.observers.discard)(str(sample.key_expr))
+
+    def _wait_for_observers(self, writer: RunWriter | None) -> None:
+        """``--wait-for N``: the start barrier for outside sessions (their liveliness tokens under
+        ``licm/<run>/observer/``, declared after their subscribers)."""
+        need = self.options.wait_for
+        if need <= 0:
+            return
+        end = time.monotonic() + self.options.wait_for_timeout
+        while len(self.observers) < need:
+            self._check_children()
+            if time.monotonic() > end:
+                raise RunAborted(f"--wait-for {need}: {len(self.observers)} outside session(s) attached within "
+                                 f"{self.options.wait_for_timeout:g} s (tokens under {self.keys.prefix}/observer/)")
+            time.sleep(0.02)
+        _err(f"licm-swarm up: {len(self.observers)} outside session(s) attached: {', '.join(sorted(self.observers))}; starting")
+        if writer is not None:
+            writer.event("observers", 0, keys=sorted(self.observers))
+
     def _wait_for_tokens(self) -> None:
         expected = self._expected_tokens()
         end = time.monotonic() + self.options.startup_timeout
@@ -513,6 +550,16 @@ class Progress:
                 self.last = 0.0
                 self.update(*self.unshown)
             self.live.stop()
+
+
+def _bind_free_port(endpoint: str) -> str:
+    """``tcp/HOST:0`` -> ``tcp/HOST:<a free port>``, so that the endpoint printed is the one to connect to."""
+    proto, _, address = endpoint.partition("/")
+    host, _, rest = address.rpartition(":")
+    port, sep, tail = rest.partition("?")
+    if proto in ("tcp", "udp") and port == "0" and host:
+        return f"{proto}/{host}:{free_port(host.strip('[]'))}" + (sep + tail if sep else "")
+    return endpoint
 
 
 def _err(line: str) -> None:
