@@ -489,7 +489,7 @@ def sweep(
         _check_out(out, force)
         if force and out is not None:
             _replace_out(out, force)
-            for name in (sw.SWEEP_FILE, "sweep_cells.csv"):
+            for name in (sw.SWEEP_FILE, "sweep_cells.csv", *(p.name for p in out.glob(".*.log"))):
                 (out / name).unlink(missing_ok=True)
     root = out if out is not None else _default_dir(f"sweep-{study.name}")
     n_jobs = jobs or parallel or (os.cpu_count() or 1)
