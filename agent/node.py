@@ -107,7 +107,7 @@ class AgentBrain:
         self.tick = msg.k
         self.q = msg.q
         self.seq += 1
-        return {"v": 1, "kind": "pose", "id": self.id, "k": msg.k, "seq": self.seq, "q": list(msg.q), "t": time.time()}
+        return wire.pose_map(self.id, msg.k, self.seq, msg.q, time.time())
 
     def on_rx(self, msg: wire.RxMsg | wire.RxView) -> dict | None:
         """One tick: own pose, sensed obstacles and deliveries in; the command out, carrying the
@@ -138,9 +138,8 @@ class AgentBrain:
         ux, uy = out.u
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
-        return {"v": 1, "kind": "cmd", "id": self.id, "k": self.tick, "u": [ux, uy],
-                "srm": out.srm_active, "trig": out.triggered, "refused": refused, "rej": dict(self.rejects),
-                "next": [self.seq, after[0], after[1], time.time()]}
+        return wire.cmd_map(self.id, self.tick, (ux, uy), out.srm_active, out.triggered, refused, dict(self.rejects),
+                            (self.seq, after[0], after[1], time.time()))
 
     def _remember(self, j: int, k: int, x: float, y: float) -> None:
         """Keep neighbour j's broadcast of tick k in its history (ascending, one per tick, only

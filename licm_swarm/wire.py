@@ -252,6 +252,134 @@ def encode_raw(data: dict[str, Any]) -> bytes:
     return msgpack.packb(data, use_bin_type=True)
 
 
+# typed encoders: the one place a message is built (the pydantic models above are their schema;
+# these skip validation on the hot path and produce the same maps, fields in the models' order)
+
+
+def encode_state(agent: int, k: int, q: tuple[float, float] | list[float], obs: list[Any]) -> bytes:
+    """:class:`StateMsg`: world -> agent, tick 0."""
+    return encode_raw({"v": SCHEMA_VERSION, "kind": "state", "id": agent, "k": k, "q": list(q), "obs": obs})
+
+
+def encode_rx(agent: int, k: int, q: list[float], obs: list[Any], poses: list[Any]) -> bytes:
+    """:class:`RxMsg`: world -> agent, once per tick; ``poses`` rows are [sender, tick, seq, x, y]."""
+    return encode_raw({"v": SCHEMA_VERSION, "kind": "rx", "id": agent, "k": k, "q": q, "obs": obs, "poses": poses})
+
+
+def pose_map(agent: int, k: int, seq: int, q: tuple[float, float] | list[float], t: float) -> dict[str, Any]:
+    """:class:`PoseMsg` as the map that goes on the wire: agent -> world, the first broadcast (tick 0)."""
+    return {"v": SCHEMA_VERSION, "kind": "pose", "id": agent, "k": k, "seq": seq, "q": list(q), "t": t}
+
+
+def encode_pose(agent: int, k: int, seq: int, q: tuple[float, float] | list[float], t: float) -> bytes:
+    return encode_raw(pose_map(agent, k, seq, q, t))
+
+
+def cmd_map(agent: int, k: int, u: tuple[float, float], srm: bool, trig: bool, refused: list[int], rej: dict[str, int],
+            next_broadcast: tuple[int, float, float, float] | None) -> dict[str, Any]:
+    """:class:`CmdMsg` as the map that goes on the wire: agent -> world, the command of tick ``k``
+    and the pose broadcast for ``k + 1`` as [seq, x, y, send time]."""
+    return {"v": SCHEMA_VERSION, "kind": "cmd", "id": agent, "k": k, "u": list(u), "srm": srm, "trig": trig,
+            "refused": refused, "rej": rej, "next": None if next_broadcast is None else list(next_broadcast)}
+
+
+def encode_cmd(agent: int, k: int, u: tuple[float, float], srm: bool, trig: bool, refused: list[int], rej: dict[str, int],
+               next_broadcast: tuple[int, float, float, float] | None) -> bytes:
+    return encode_raw(cmd_map(agent, k, u, srm, trig, refused, rej, next_broadcast))
+
+
+def encode_ctl(cmd: Literal["start", "stop"], reason: str = "") -> bytes:
+    """:class:`CtlMsg`: supervisor -> all."""
+    return encode(CtlMsg(cmd=cmd, reason=reason))
+
+
+def encode_status(kind: str, **fields: Any) -> bytes:
+    """:class:`StatusMsg`: world -> supervisor (``done`` carries the run's totals as extra fields)."""
+    return encode_raw({"v": SCHEMA_VERSION, "kind": kind, **fields})
+
+
+# ------------------------------------------------------------------------------------------------
+# telemetry: world -> supervisor, one message per tick (the field table below is its schema;
+# docs/protocol.md lists the same fields and encodings, and a test holds the two equal)
+
+
+class TelemetryGrid(NamedTuple):
+    """A per-agent or per-link array of the telemetry, as little-endian bytes."""
+
+    name: str
+    dtype: str  # numpy dtype string, little-endian
+    shape: str  # "N,2" | "N" | "N,N" (sender row, receiver column)
+    record: bool  # part of the tick's record (poses, commands, flags) rather than the link counts
+    doc: str
+
+    def dims(self, n: int) -> tuple[int, ...]:
+        return {"N,2": (n, 2), "N": (n,), "N,N": (n, n)}[self.shape]
+
+    def size(self, n: int) -> int:
+        """Its byte length for ``n`` agents."""
+        count = 1
+        for d in self.dims(n):
+            count *= d
+        return count * int(self.dtype[-1])
+
+    @property
+    def encoding(self) -> str:
+        return f"{self.dtype} ({self.shape})"
+
+
+# in the order the supervisor checks them; the record's fields come first
+TELEMETRY_GRIDS: tuple[TelemetryGrid, ...] = (
+    TelemetryGrid("q", "<f8", "N,2", True, "true poses at tick k"),
+    TelemetryGrid("u", "<f8", "N,2", True, "commands as applied from k to k + 1 (saturated; NaN as 0)"),
+    TelemetryGrid("heading", "<f8", "N", True, "headings after the tick's commands"),
+    TelemetryGrid("alive", "u1", "N", True, "1 where the agent is alive"),
+    TelemetryGrid("srm", "u1", "N", True, "1 where SRM is active"),
+    TelemetryGrid("trig", "u1", "N", True, "1 where SRM triggered at this tick"),
+    TelemetryGrid("in_range", "u1", "N,N", False, "1 where sender and receiver were within rho_com"),
+    TelemetryGrid("sent", "u1", "N,N", False, "broadcasts of the sender that reached the relay while in range"),
+    TelemetryGrid("dropped", "u1", "N,N", False, "broadcasts the channel dropped (injected loss)"),
+    TelemetryGrid("delivered", "u1", "N,N", False, "deliveries the receiver's command confirmed"),
+    TelemetryGrid("age", "<i4", "N,N", False, "k minus the tick of the delivered broadcast, -1 where none"),
+    TelemetryGrid("uplink_gaps", "<i8", "N", False, "broadcasts that never reached the relay (sequence gaps)"),
+    TelemetryGrid("late_delivered", "u1", "N,N", False, "deliveries confirmed by a late command"),
+    TelemetryGrid("late_broadcasts", "<i8", "N", False, "broadcasts lost because their command came late"),
+)
+
+# the other fields of a telemetry message: name -> (encoding, meaning)
+TELEMETRY_SCALARS: dict[str, tuple[str, str]] = {
+    "v": ("int", "schema version, 1"),
+    "kind": ("str", '"telemetry"'),
+    "k": ("int", "the tick"),
+    "n": ("int", "the number of agents N"),
+    "leader": ("int", "the leader's index (0-based)"),
+    "late": ("list[int]", "ids whose command was missing at this tick"),
+    "tick_s": ("float", "seconds since the world started ticking (its monotonic clock)"),
+    "world_rejects": ("int", "payloads the world has rejected so far"),
+    "agent_rejects": ("int", "payloads the agents have rejected so far, as their last commands reported"),
+}
+
+
+def telemetry_fields() -> dict[str, str]:
+    """Every field of a telemetry message -> its encoding (what docs/protocol.md must list)."""
+    out = {name: enc for name, (enc, _) in TELEMETRY_SCALARS.items()}
+    out.update({g.name: g.encoding for g in TELEMETRY_GRIDS})
+    return out
+
+
+TELEMETRY_RECORD = tuple(g for g in TELEMETRY_GRIDS if g.record)
+TELEMETRY_LINKS = tuple(g for g in TELEMETRY_GRIDS if not g.record)
+
+
+def encode_telemetry(k: int, n: int, leader: int, grids: dict[str, bytes], late: list[int], tick_s: float,
+                     world_rejects: int, agent_rejects: int) -> bytes:
+    """One telemetry message; ``grids`` holds the bytes of every :data:`TELEMETRY_GRIDS` field."""
+    data: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": "telemetry", "k": k, "n": n, "leader": leader}
+    for g in TELEMETRY_GRIDS:
+        data[g.name] = grids[g.name]
+    data.update(late=late, tick_s=tick_s, world_rejects=world_rejects, agent_rejects=agent_rejects)
+    return encode_raw(data)
+
+
 def unpack(payload: bytes) -> Any:
     if len(payload) > MAX_PAYLOAD:
         raise Reject("oversized", f"{len(payload)} bytes")
@@ -310,10 +438,36 @@ class _Bad(Exception):
     pass
 
 
-_TICK_MAX = 1 << 62
+def _bound(annotation: Any, name: str) -> int:
+    """A bound (``le``, ``max_length``) of an ``Annotated`` type alias, from its pydantic metadata."""
+    for meta in getattr(annotation, "__metadata__", ()):
+        for item in getattr(meta, "metadata", [meta]):
+            value = getattr(item, name, None)
+            if value is not None:
+                return int(value)
+    raise LookupError(f"{annotation!r} has no {name}")
+
+
+def _field_bound(model: type[BaseModel], field: str, name: str) -> int:
+    """A bound of one field of a model (``max_length`` of a list, ...), from the model itself."""
+    for item in model.model_fields[field].metadata:
+        value = getattr(item, name, None)
+        if value is not None:
+            return int(value)
+    raise LookupError(f"{model.__name__}.{field} has no {name}")
+
+
+# the hand decoders' limits, read from the models (the schema of record), never copied
+TICK_MAX = _TICK_MAX = _bound(Tick, "le")
+COUNT_MAX = _COUNT_MAX = _bound(Count, "le")
+_AGENT_MAX = _bound(AgentId, "le")
+REASON_MAX_LENGTH = _REASON_MAX_LENGTH = _bound(RejectReason, "max_length")
 _RX_FIELDS = frozenset(RxMsg.model_fields)
 _CMD_FIELDS = frozenset(CmdMsg.model_fields)
-_MAX_OBS = 10_000
+_MAX_OBS = _field_bound(RxMsg, "obs", "max_length")
+_MAX_POSES = _field_bound(RxMsg, "poses", "max_length")
+_MAX_REFUSED = _field_bound(CmdMsg, "refused", "max_length")
+_MAX_REJ = _field_bound(CmdMsg, "rej", "max_length")
 
 
 def _finite(x: Any) -> float:
@@ -359,7 +513,7 @@ def _head(data: Any, fields: frozenset[str], kind: str) -> tuple[int, int]:
         raise _Bad
     if data.get("kind", kind) != kind:
         raise _Bad
-    return _int(data["id"], 1, MAX_AGENTS), _int(data["k"], 0, _TICK_MAX)
+    return _int(data["id"], 1, _AGENT_MAX), _int(data["k"], 0, _TICK_MAX)
 
 
 def _own(msg_id: int, agent_from_key: int | None) -> None:
@@ -375,10 +529,10 @@ def decode_rx(payload: bytes, agent_from_key: int | None = None) -> RxView:
         q = _vec2(data["q"])
         obs = [_vec2(o) for o in _list(data.get("obs", []), _MAX_OBS)]
         poses = []
-        for row in _list(data.get("poses", []), MAX_AGENTS):
+        for row in _list(data.get("poses", []), _MAX_POSES):
             if type(row) is not list or len(row) != 5:
                 raise _Bad
-            poses.append((_int(row[0], 1, MAX_AGENTS), _int(row[1], 0, _TICK_MAX), _int(row[2], 0, _TICK_MAX),
+            poses.append((_int(row[0], 1, _AGENT_MAX), _int(row[1], 0, _TICK_MAX), _int(row[2], 0, _COUNT_MAX),
                           _finite(row[3]), _finite(row[4])))
     except (_Bad, KeyError):
         raise Reject("schema", "rx") from None
@@ -395,19 +549,19 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         srm, trig = data.get("srm", False), data.get("trig", False)
         if type(srm) is not bool or type(trig) is not bool:
             raise _Bad
-        refused = [_int(row, 0, _TICK_MAX) for row in _list(data.get("refused", []), MAX_AGENTS)]
+        refused = [_int(row, 0, _COUNT_MAX) for row in _list(data.get("refused", []), _MAX_REFUSED)]
         rej = data.get("rej", {})
-        if type(rej) is not dict or len(rej) > MAX_REASONS:
+        if type(rej) is not dict or len(rej) > _MAX_REJ:
             raise _Bad
         for reason, count in rej.items():
-            if type(reason) is not str or len(reason) > 32:
+            if type(reason) is not str or len(reason) > _REASON_MAX_LENGTH:
                 raise _Bad
-            _int(count, 0, _TICK_MAX)
+            _int(count, 0, _COUNT_MAX)
         nxt = data.get("next")
         if nxt is not None:
             if type(nxt) is not list or len(nxt) != 4:
                 raise _Bad
-            nxt = (_int(nxt[0], 0, _TICK_MAX), _finite(nxt[1]), _finite(nxt[2]), _finite(nxt[3]))
+            nxt = (_int(nxt[0], 0, _COUNT_MAX), _finite(nxt[1]), _finite(nxt[2]), _finite(nxt[3]))
     except (_Bad, KeyError):
         raise Reject("schema", "cmd") from None
     _own(msg_id, agent_from_key)

@@ -28,23 +28,18 @@ import numpy as np
 
 from licm_swarm import wire
 
-# telemetry fields as (N, N) or (N,) grids: key, dtype, shape for n agents (the order of the checks)
-_RECORD_FIELDS: tuple[tuple[str, str, bool], ...] = (  # key, dtype, (n, 2) rather than (n,)
-    ("q", "<f8", True), ("u", "<f8", True), ("heading", "<f8", False),
-    ("alive", "u1", False), ("srm", "u1", False), ("trig", "u1", False),
-)
-_LINK_FIELDS: tuple[tuple[str, str, bool], ...] = (  # key, dtype, (n, n) rather than (n,)
-    ("in_range", "u1", True), ("sent", "u1", True), ("dropped", "u1", True), ("delivered", "u1", True),
-    ("age", "<i4", True), ("uplink_gaps", "<i8", False), ("late_delivered", "u1", True), ("late_broadcasts", "<i8", False),
-)
+# telemetry fields as (n, 2), (n,) or (n, n) grids: key, dtype, shape flag, from the wire's field table
+# (the order of the checks)
+_RECORD_FIELDS: tuple[tuple[str, str, bool], ...] = tuple(  # key, dtype, (n, 2) rather than (n,)
+    (g.name, g.dtype, g.shape == "N,2") for g in wire.TELEMETRY_RECORD)
+_LINK_FIELDS: tuple[tuple[str, str, bool], ...] = tuple(  # key, dtype, (n, n) rather than (n,)
+    (g.name, g.dtype, g.shape == "N,N") for g in wire.TELEMETRY_LINKS)
 
 
 @functools.lru_cache(maxsize=8)
 def _layout(n: int) -> tuple[tuple[str, int], ...]:
     """(key, expected byte length) of every grid, in the order :func:`decode_telemetry` checks them."""
-    rec = [(k, n * (2 if pair else 1) * np.dtype(dt).itemsize) for k, dt, pair in _RECORD_FIELDS]
-    links = [(k, n * (n if square else 1) * np.dtype(dt).itemsize) for k, dt, square in _LINK_FIELDS]
-    return tuple(rec + links)
+    return tuple((g.name, g.size(n)) for g in wire.TELEMETRY_GRIDS)
 
 
 @functools.lru_cache(maxsize=8)
@@ -175,7 +170,7 @@ def decode_telemetry(payload: bytes, n: int) -> Telemetry:
     if not isinstance(data, dict) or data.get("v") != wire.SCHEMA_VERSION or data.get("kind") != "telemetry":
         raise wire.Reject("schema", "not telemetry")
     k, leader = data.get("k"), data.get("leader")
-    if data.get("n") != n or type(k) is not int or not 0 <= k <= 1 << 62 or type(leader) is not int or not 0 <= leader < n:
+    if data.get("n") != n or type(k) is not int or not 0 <= k <= wire.TICK_MAX or type(leader) is not int or not 0 <= leader < n:
         raise wire.Reject("schema", "telemetry header")
     late = data.get("late", [])
     if not isinstance(late, list) or len(late) > n or not all(type(a) is int and 1 <= a <= n for a in late):
@@ -360,7 +355,7 @@ def counts_by_reason(value: Any) -> dict[str, int]:
     """A reject-count map from the network (``{reason: count}``), keeping only well-formed entries."""
     if not isinstance(value, dict):
         return {}
-    return {k: v for k, v in value.items() if type(k) is str and len(k) <= 32 and type(v) is int and 0 <= v <= 1 << 62}
+    return {k: v for k, v in value.items() if type(k) is str and len(k) <= wire.REASON_MAX_LENGTH and type(v) is int and 0 <= v <= wire.COUNT_MAX}
 
 
 class Intake:

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
 from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
-from licm_swarm import geometry
+from licm_swarm import geometry, wire
 from licm_swarm.geometry import BatchContacts, batch_contacts
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
@@ -79,10 +79,8 @@ class TickLike(Protocol):
 
 
 # the per-tick fields a batch is built from: name in ``raw``, dtype, trailing shape (n = agents)
-_TICK_FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = (
-    ("q", "<f8", (2,)), ("u", "<f8", (2,)), ("heading", "<f8", ()),
-    ("alive", "u1", ()), ("srm", "u1", ()), ("trig", "u1", ()),
-)
+_TICK_FIELDS: tuple[tuple[str, str, tuple[int, ...]], ...] = tuple(  # the telemetry's record, from the wire's table
+    (g.name, g.dtype, g.dims(1)[1:]) for g in wire.TELEMETRY_RECORD)
 _RECORD_ATTR = {"q": "q", "u": "u", "heading": "heading", "alive": "alive", "srm": "srm_active", "trig": "triggered"}
 
 

@@ -394,7 +394,7 @@ class World:
         return code
 
     def _status(self, kind: str, **fields: object) -> None:
-        self.pub_status.put(wire.encode_raw({"v": wire.SCHEMA_VERSION, "kind": kind, **fields}))
+        self.pub_status.put(wire.encode_status(kind, **fields))
 
     def _wait_for_start(self) -> bool:
         """Until the supervisor said start and every agent's token is up (bounded)."""
@@ -417,8 +417,7 @@ class World:
         alive = self.alive.copy()
         self.inbox.open("pose", 0, {int(i) + 1 for i in np.flatnonzero(alive)})
         for i in np.flatnonzero(alive):
-            self.pub_state[i].put(wire.encode_raw({"v": 1, "kind": "state", "id": int(i) + 1, "k": 0,
-                                                   "q": [float(self.q[i, 0]), float(self.q[i, 1])], "obs": []}))
+            self.pub_state[i].put(wire.encode_state(int(i) + 1, 0, [float(self.q[i, 0]), float(self.q[i, 1])], []))
         poses = self.inbox.wait(until)
         return [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items())]
 
@@ -472,7 +471,7 @@ class World:
                     row = rows[id(b)] = b.wire_row
                 poses.append(row)
             given[i] = tuple([(b.sender, b.tick) for b in items])
-            self.pub_rx[i].put(wire.encode_raw({"v": 1, "kind": "rx", "id": i + 1, "k": tick, "q": q[i], "obs": sensed[i], "poses": poses}))
+            self.pub_rx[i].put(wire.encode_rx(i + 1, tick, q[i], sensed[i], poses))
         return given
 
     def _take_commands(self, cmds: dict, alive: np.ndarray) -> np.ndarray:
@@ -663,8 +662,7 @@ class World:
         def grid(a: np.ndarray | None) -> bytes:
             return empty if a is None else _le(a, "u1")
 
-        return wire.encode_raw({
-            "v": 1, "kind": "telemetry", "k": tick, "n": n, "leader": leader,
+        grids = {
             "q": _le(q, "<f8"), "u": _le(np.asarray(u), "<f8"),
             "heading": _le(heading, "<f8"), "alive": _le(alive, "u1"),
             "srm": _le(srm_active, "u1"), "trig": _le(triggered, "u1"),
@@ -673,9 +671,9 @@ class World:
             "age": _le(age, "<i4"), "uplink_gaps": _le(uplink_gaps, "<i8"),
             "late_delivered": grid(late_delivered),
             "late_broadcasts": bytes(8 * n) if late_broadcasts is None else _le(late_broadcasts, "<i8"),
-            "late": [int(a) for a in late], "tick_s": tick_s,
-            "world_rejects": int(sum(self.inbox.rejects.values())), "agent_rejects": min(sum(sum(r.values()) for r in self.agent_rejects), 1 << 62),
-        })
+        }
+        return wire.encode_telemetry(tick, n, leader, grids, [int(a) for a in late], tick_s, int(sum(self.inbox.rejects.values())),
+                                     min(sum(sum(r.values()) for r in self.agent_rejects), wire.COUNT_MAX))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -395,3 +395,57 @@ def test_key_parsers_never_raise_on_odd_digits(tail):
     k = wire.Keys("run1")
     assert k.parse_agent_key(f"licm/run1/agent/{tail}/pose") is None
     assert k.parse_alive_agent(f"licm/run1/alive/agent/{tail}") is None
+
+
+# --- typed encoders and the telemetry's field table ----------------------------------------------
+
+
+def test_typed_encoders_make_the_models_messages():
+    assert wire.decode(wire.encode_state(2, 0, (1.0, 2.0), [[3.0, 4.0]]), StateMsg, 2) == StateMsg(id=2, k=0, q=(1.0, 2.0),
+                                                                                                     obs=[(3.0, 4.0)])
+    rx = wire.decode(wire.encode_rx(1, 5, [0.5, 0.5], [], [[2, 5, 6, 1.0, 1.0]]), RxMsg, 1)
+    assert rx == RxMsg(id=1, k=5, q=(0.5, 0.5), poses=[(2, 5, 6, 1.0, 1.0)])
+    assert wire.decode_rx(wire.encode_rx(1, 5, [0.5, 0.5], [], [[2, 5, 6, 1.0, 1.0]]), 1) == tuple(rx.model_dump().values())
+    assert wire.decode(wire.encode_pose(3, 0, 1, (1.0, 1.0), 12.5), PoseMsg, 3) == PoseMsg(id=3, k=0, seq=1, q=(1.0, 1.0), t=12.5)
+    cmd = wire.encode_cmd(3, 7, (0.1, 0.0), True, False, [0], {"old_tick": 2}, (8, 1.0, 2.0, 3.0))
+    assert wire.decode(cmd, CmdMsg, 3) == CmdMsg(id=3, k=7, u=(0.1, 0.0), srm=True, refused=[0], rej={"old_tick": 2},
+                                                 next=(8, 1.0, 2.0, 3.0))
+    assert wire.decode(wire.encode_ctl("stop", "bye"), CtlMsg) == CtlMsg(cmd="stop", reason="bye")
+    assert wire.decode(wire.encode_status("done", reason="arrived", ticks=3), StatusMsg).ticks == 3
+
+
+def test_hand_decoder_limits_come_from_the_models():
+    assert wire._TICK_MAX == wire.RxMsg.model_fields["k"].metadata[-1].le
+    assert wire._MAX_OBS == 10_000 and wire._MAX_POSES == wire.MAX_AGENTS and wire._MAX_REJ == wire.MAX_REASONS
+    assert wire._REASON_MAX_LENGTH == 32
+
+
+def test_telemetry_round_trip_through_the_field_table():
+    import numpy as np
+
+    from licm_swarm.supervisor.monitor import decode_telemetry
+
+    n = 3
+    grids = {g.name: bytes(g.size(n)) for g in wire.TELEMETRY_GRIDS}
+    grids["q"] = np.arange(2 * n, dtype="<f8").tobytes()
+    tel = decode_telemetry(wire.encode_telemetry(4, n, 2, grids, [1], 0.5, 0, 0), n)
+    assert tel.record.tick == 4 and tel.record.leader == 2 and tel.late == [1]
+    assert tel.record.q.tolist() == [[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]]
+    assert set(msgpack.unpackb(wire.encode_telemetry(4, n, 2, grids, [], 0.0, 0, 0))) == set(wire.telemetry_fields())
+
+
+def _doc_telemetry_table() -> dict[str, str]:
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text(encoding="utf-8")
+    section = text.split("## Telemetry fields", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and cells[0].startswith("`") and cells[1].startswith("`"):
+            rows[cells[0].strip("`")] = cells[1].strip("`")
+    return rows
+
+
+def test_protocol_doc_names_every_telemetry_field_and_its_encoding():
+    assert _doc_telemetry_table() == wire.telemetry_fields()
