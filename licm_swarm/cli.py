@@ -280,7 +280,7 @@ def _up_network(scenario: Scenario, listen: list[str] | None, connect: list[str]
     for flag, values, key in (("--listen", listen, "zenoh.listen"), ("--connect", connect, "zenoh.connect")):
         given = [(f"{flag} {v}", v) for v in values] if values else [(f"{key}: {v}", v) for v in getattr(scenario.zenoh, key.split(".")[1])]
         for label, v in given:
-            problem = zsession.endpoint_problem(v, listening=flag == "--listen")
+            problem = zsession.endpoint_problem(v, listening=flag == "--listen") or (_cannot_listen(v) if flag == "--listen" else None)
             if problem:
                 fail(f"{label}: {problem}")
         chosen[flag] = tuple(v for _, v in given)
@@ -291,6 +291,23 @@ def _up_network(scenario: Scenario, listen: list[str] | None, connect: list[str]
         typer.echo("licm-swarm up: warning: zenoh.multicast_scouting=true is not used by up (its processes find each other "
                    "through the hub's endpoint); it applies to roles started by hand", err=True)
     return {"listen": chosen["--listen"], "connect": chosen["--connect"], "wait_for": wait_for, "wait_for_timeout": timeout}
+
+
+def _cannot_listen(endpoint: str) -> str | None:
+    """Why a tcp/HOST:PORT endpoint cannot be listened on right now (in use, not this host's address), or None."""
+    import socket
+
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("?")[0].rpartition(":")
+    if proto != "tcp" or port == "0":
+        return None
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host.strip("[]"), int(port)))
+    except OSError as exc:
+        return f"cannot listen there: {exc.strerror or exc}"
+    return None
 
 
 @app.command()

@@ -110,7 +110,13 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_runs(start, tmp_pa
 
 
 def test_bad_study_input_is_one_line_exit_2(tmp_path):
+    import socket
+
     (tmp_path / "junk").mkdir()
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    taken = f"tcp/127.0.0.1:{busy.getsockname()[1]}"
     cases = [
         (["sweep", "--grid", "gains.bogus=1,2"], "--grid gains.bogus=1,2"),
         (["sweep", "--grid", "gains.epsilon=0.1,-2"], "--grid gains.epsilon=0.1,-2"),
@@ -123,6 +129,7 @@ def test_bad_study_input_is_one_line_exit_2(tmp_path):
         (["compare", str(tmp_path / "junk"), "--out", str(tmp_path / "c")], "not a run directory"),
         (["up", "--listen", "bogus"], "--listen bogus"),
         (["up", "--wait-for", "-1"], "--wait-for -1"),
+        (["up", "--listen", taken], f"--listen {taken}: cannot listen there"),
         (["up", "--set", 'zenoh.listen=["tcp/1.2.3.4"]'], "zenoh.listen: tcp/1.2.3.4"),
     ]
     procs = [subprocess.Popen([*CLI, *a], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -132,6 +139,7 @@ def test_bad_study_input_is_one_line_exit_2(tmp_path):
             stdout, stderr = p.communicate(timeout=60)
             assert p.returncode == 2 and stderr.count("\n") == 1 and needle in stderr, (args, stderr)
     finally:
+        busy.close()
         for p in procs:
             kill_process_group(p)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk"]
