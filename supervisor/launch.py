@@ -194,7 +194,7 @@ class Supervisor:
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
         hub_ep = Endpoints(mode="router" if router else "peer", listen=(self.hub, *outside), connect=self.options.connect)
         if outside or self.options.connect or self.options.wait_for:
-            where = f"outside sessions attach at {', '.join(outside)} (Zenoh client mode)" if outside else "no --listen endpoint"
+            where = f"outside sessions attach at {', '.join(outside or (self.hub,))} (Zenoh client mode)"
             if self.options.connect:
                 where += f"; the hub connects to {', '.join(self.options.connect)}"
             barrier = (f"; the first tick waits for {self.options.wait_for} liveliness token(s) under {self.keys.prefix}/observer/* "
