@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from licm_swarm.config import ConfigError
-from licm_swarm.supervisor.sweep import (SWEEP_FILE, cell_rows, columns_of, fmt_value, load_study, numeric_metrics, read_metrics,
+from licm_swarm.supervisor.sweep import (SWEEP_FILE, cell_rows, fmt_value, load_study, read_metrics,
                                          scalar_metrics, write_csv)
 
 OUT_FILES = ("compare.csv", "compare-errors.png", "compare-metrics.png")

@@ -13,7 +13,7 @@ from scipy import stats
 from licm_swarm.config import ConfigError
 from licm_swarm.scenarios import resolve
 from licm_swarm.supervisor import compare, studyplots
-from licm_swarm.supervisor.sweep import (Axis, cell_rows, make_cells, mean_ci, parse_grid, parse_grid_flag, plan, read_csv,
+from licm_swarm.supervisor.sweep import (Axis, make_cells, mean_ci, parse_grid, parse_grid_flag, plan, read_csv,
                                          scalar_metrics, split_values, write_tables)
 
 
