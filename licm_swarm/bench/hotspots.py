@@ -2,25 +2,26 @@
 
 ``python -m licm_swarm.bench.hotspots [--agents 6 24] [--ticks 300]``
 
-One world (:class:`licm_swarm.world.node.World`, no session opened), N transport-free agent
+The transport-free world core (:class:`licm_swarm.world.core.WorldCore`), N transport-free agent
 brains and the supervisor's telemetry path run the tick's data path as the processes do (same
-functions, same payloads), each piece timed with ``perf_counter``.  It follows the one-round tick
-of commit 80cd99f (as in 4eea987): tick 0 is ``state(0)`` -> ``pose(0)`` (run once, untimed, through
-``World._first_broadcasts``); every tick ``k`` then is the relay through the channel, ``rx(k)`` built
-and encoded per agent (``World._send_ticks``), the agent's decode + ``on_rx`` + encode of ``cmd(k)``
-(which carries its broadcast for ``k + 1``), the world's decode of the commands (``Inbox.offer``),
-``_take_commands`` and ``_take_late_commands``, the telemetry (``World._telemetry_of``; the world
-builds and publishes it during the next tick, the cost is the same), the supervisor's ``decode_telemetry``,
-``RunWriter.record`` and ``LinkStats.add``, and the integration.  The first 50 ticks warm up
-untimed; the "of which" rows are timed inside the real calls by thin wrappers.  Left out is Zenoh itself
-(puts, the callback thread hop, the inbox's condition wake-ups), which the floor section measures.
-This is a diagnostic: it calls internal APIs and may need updating with them.
+functions, same payloads), each piece timed with ``perf_counter``.  Tick 0 is ``state(0)`` ->
+``pose(0)`` (run once, untimed); every tick ``k`` then is the radio (``WorldCore.open_tick``),
+``rx(k)`` built and encoded per agent (``WorldCore.send_rx``), the agent's decode + ``on_rx`` +
+encode of ``cmd(k)`` (which carries its broadcast for ``k + 1``), the world's decode of the
+commands (``wire.decode_cmd``, as its inbox does), ``WorldCore.close_tick`` (commands, hold,
+integration, the stop rule), the telemetry (``WorldCore.take_telemetry``; the world builds and
+publishes it during the next tick, the cost is the same), and the supervisor's
+``decode_telemetry``, ``RunWriter.record`` and ``LinkStats.add``.  The first 50 ticks warm up
+untimed; the "of which" rows are timed inside the real calls by thin wrappers.  Left out is Zenoh
+itself (puts, the callback thread hop, the inbox's condition wake-ups), which the floor section
+measures.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import sys
 import tempfile
@@ -28,71 +29,24 @@ import time
 from pathlib import Path
 
 
-class _Payload:
-    def __init__(self, data: bytes) -> None:
-        self.data = data
-
-    def to_bytes(self) -> bytes:
-        return self.data
-
-
-class _Sample:
-    """Just what the world's ``Inbox.offer`` reads from a ``zenoh.Sample``."""
-
-    def __init__(self, key: str, data: bytes) -> None:
-        self.key_expr = key
-        self.payload = _Payload(data)
-
-
-class _Capture:
-    """Stands in for a world publisher: keeps the last payload ``put``."""
-
-    def __init__(self) -> None:
-        self.data = b""
-
-    def put(self, data: bytes) -> None:
-        self.data = data
-
-
-class _Loopback:
-    """A tick-0 ``state`` publisher: the agent answers at once and its ``pose`` goes into the world's inbox."""
-
-    def __init__(self, brain, world, wire) -> None:
-        self.brain, self.world, self.wire = brain, world, wire
-
-    def put(self, data: bytes) -> None:
-        reply = self.brain.on_state(self.wire.decode(data, self.wire.StateMsg, self.brain.id))
-        if reply is not None:
-            self.world.inbox.offer(_Sample(self.world.keys.pose(self.brain.id), self.wire.encode_raw(reply)))
-
-
 def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -> dict:
-    import numpy as np
-
     from licm_swarm import engine, wire
     from licm_swarm.agent import node as agent_node
     from licm_swarm.agent.node import AgentBrain
     from licm_swarm.scenarios import resolve
     from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
     from licm_swarm.supervisor.results import RunWriter
-    from licm_swarm.world import physics
-    from licm_swarm.world.channel import Broadcast, LinkConditions
-    from licm_swarm.world.node import World, _TickDone
-    from licm_swarm.zsession import Endpoints
+    from licm_swarm.world.core import WorldCore
 
     sc = resolve(shape="polygon", agents=n, overrides=["stop.formation_tolerance=1e-9"])
     eng = engine.Engine(sc)
     for _ in range(warm):  # mid-run positions: the formation among the paper's obstacles
         eng.step()
-    world = World(sc, "hotspots", Endpoints())
+    world = WorldCore(sc)
     world.q = eng.q.copy()
     world.heading = eng.heading.copy()
-    world.alive[:] = True
-    world.ever_alive[:] = True
-    keys = world.keys
+    world.apply_membership([world.set_alive(a, True) for a in range(1, n + 1)], -1)
     brains = [AgentBrain(sc, a) for a in range(1, n + 1)]
-    lim = sc.limits
-    conditions = LinkConditions(n, sc.channel.loss, sc.channel.delay, sc.channel.jitter, sc.faults, sc.seed, None)
     cost: dict[str, float] = {}
     pc = time.perf_counter
 
@@ -102,16 +56,16 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     # "of which" parts, timed inside the real calls (the wrappers cost two perf_counter calls)
     sensed_obstacles = world.sensed_obstacles
 
-    def timed_sensing(alive, bodies):
+    def timed_sensing(alive, bodies):  # noqa: ANN001, ANN202 - a wrapper of WorldCore.sensed_obstacles
         t = pc()
         out = sensed_obstacles(alive, bodies)
         add("world:   of which sensed_obstacles", t)
         return out
 
-    world.sensed_obstacles = timed_sensing
+    world.sensed_obstacles = timed_sensing  # type: ignore[method-assign]
     one_agent_command = agent_node.one_agent_command
 
-    def timed_law(*args):
+    def timed_law(*args):  # noqa: ANN002, ANN202 - a wrapper of one_agent_command
         t = pc()
         out = one_agent_command(*args)
         add("agent:   of which one_agent_command", t)
@@ -120,75 +74,67 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     for b in brains:
         inputs = b.inputs
 
-        def timed_inputs(inputs=inputs):
+        def timed_inputs(inputs=inputs):  # noqa: ANN001, ANN202 - a wrapper of AgentBrain.inputs
             t = pc()
             out = inputs()
             add("agent:   of which inputs()", t)
             return out
 
-        b.inputs = timed_inputs
+        b.inputs = timed_inputs  # type: ignore[method-assign]
 
     tmp = tempfile.TemporaryDirectory(prefix="licm-hotspots-")
     writer = RunWriter(Path(tmp.name) / "run", sc, mode="hotspots")
     links = LinkStats(n)
-    rx_pubs = [_Capture() for _ in range(n)]
-    world.pub_rx = rx_pubs
-    world.pub_state = [_Loopback(b, world, wire) for b in brains]
     answered = delivered_total = 0
-    agent_node.one_agent_command = timed_law
+    agent_node.one_agent_command = timed_law  # type: ignore[assignment]
     try:
         # tick 0: state(0) -> pose(0), the first broadcasts (untimed)
-        broadcasts = world._first_broadcasts(time.monotonic() + 5.0)
-        if len(broadcasts) != n:
-            raise RuntimeError(f"tick 0: {len(broadcasts)} of {n} first broadcasts")
-        history: dict[int, dict] = {}
+        poses = {}
+        for i, payload in world.state_messages():
+            reply = brains[i].on_state(wire.decode(payload, wire.StateMsg, i + 1))
+            if reply is not None:
+                poses[i + 1] = wire.decode(wire.encode_raw(reply), wire.PoseMsg, i + 1)
+        if len(world.first_poses(poses)) != n:
+            raise RuntimeError(f"tick 0: {len(poses)} of {n} first broadcasts")
+        world.running = True
         for tick in range(warmup_ticks + ticks):
             if tick == warmup_ticks:  # first calls (imports, caches, pydantic) are not the steady state
                 cost.clear()
                 answered = delivered_total = 0
             # world: the radio
             t = pc()
-            alive = world.alive.copy()
-            leader = world.leader(alive)
-            live = {i + 1 for i in np.flatnonzero(alive)}
-            uplink_gaps, result, due = world._relay(tick, broadcasts, alive, conditions)
-            add("world: relay (gaps, conditions, transmit, due)", t)
+            opened = world.open_tick()
+            if opened is None:
+                raise RuntimeError(f"tick {tick}: no leader")
+            add("world: open_tick (leader, gaps, conditions, transmit, due)", t)
             # world: rx(k) to every live agent
-            world.inbox.open("cmd", tick, live)
             t = pc()
-            given = world._send_ticks(tick, alive, np.flatnonzero(world.ever_alive & ~alive), due)
-            history[tick] = given
-            history.pop(tick - 256, None)
-            add("world: _send_ticks (sensing, build+encode N rx)", t)
+            rx: list[tuple[int, bytes]] = []
+            given = world.send_rx(opened, lambda i, payload: rx.append((i, payload)))
+            add("world: send_rx (sensing, build+encode N rx)", t)
             # agents: rx(k) -> cmd(k) carrying the broadcast for k + 1
             cmds_out = []
-            for i, b in enumerate(brains):
+            for i, payload in rx:
+                b = brains[i]
                 t = pc()
-                msg = wire.decode_rx(rx_pubs[i].data, b.id)
+                msg = wire.decode_rx(payload, b.id)
                 add("agent: decode rx", t)
                 t = pc()
                 reply = b.on_rx(msg)
                 add("agent: on_rx (table, inputs, one_agent_command, next)", t)
                 t = pc()
-                cmds_out.append(wire.encode_raw(reply))
+                cmds_out.append((b.id, wire.encode_raw(reply)))
                 add("agent: encode cmd", t)
-            # world: the commands in (the subscriber callback), applied
+            # world: the commands in (the inbox's decode), then the tick closed
             t = pc()
-            for i, c in enumerate(cmds_out):
-                world.inbox.offer(_Sample(keys.cmd(i + 1), c))
-            add("world: Inbox.offer cmd (N, decode)", t)
+            cmds = {a: wire.decode_cmd(c, a) for a, c in cmds_out}
+            add("world: decode cmd (N)", t)
             t = pc()
-            cmds = dict(world.inbox.round.got)
-            triggered = world._take_commands(cmds, alive)
-            late_delivered, late_broadcasts = world._take_late_commands(history)
-            missing = world._hold_missing(cmds, live)
-            u = np.where(alive[:, None], world.u_hold, 0.0)
-            done = _TickDone(tick, leader, world.q, u, alive, world.srm_active.copy(), triggered, result, cmds, given,
-                             missing, 0.0, uplink_gaps, late_delivered, late_broadcasts)
-            broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items()) if m.next is not None]
-            add("world: take commands, late, hold, next broadcasts", t)
+            world.close_tick(cmds)
+            add("world: close_tick (commands, hold, physics.step, stop rule)", t)
             t = pc()
-            tel_payload = world._telemetry_of(done)
+            tel_payload = world.take_telemetry()
+            assert tel_payload is not None
             add("world: telemetry (confirmations, heading, encode)", t)
             # supervisor
             t = pc()
@@ -200,24 +146,17 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             t = pc()
             links.add(tel)
             add("supervisor: LinkStats.add", t)
-            # world: integrate
-            t = pc()
-            world.q = physics.step(world.q, u, lim.dt, lim.v_max, alive)
-            engine.stop_reached(world.q, world.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance)
-            add("world: physics.step + stop_reached", t)
             answered += len(cmds)
             delivered_total += sum(len(g) for g in given.values())
-            if missing or len(broadcasts) != n:
-                raise RuntimeError(f"tick {tick}: agents {missing} did not answer")
-        rejects = dict(world.inbox.rejects) | {f"agent {b.id}": sum(b.rejects.values()) for b in brains if b.rejects}
+            if world.missing or len(world.broadcasts) != n:
+                raise RuntimeError(f"tick {tick}: agents {world.missing} did not answer")
+        rejects = dict(world.rejects) | {f"agent {b.id}": sum(b.rejects.values()) for b in brains if b.rejects}
         if rejects:
             raise RuntimeError(f"rejected messages: {rejects}")
     finally:
         agent_node.one_agent_command = one_agent_command
-        try:
+        with contextlib.suppress(Exception):  # the figures above matter, not this file
             writer.close(True, "hotspots")
-        except Exception:  # noqa: BLE001, S110 - the figures above matter, not this file
-            pass
         tmp.cleanup()
     rows = []
     for name, seconds in cost.items():
@@ -227,7 +166,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
                      "us_per_tick_per_agent": round(per_tick_us / n, 1) if who == "agent" else None})
     order = [r["part"] for r in rows if "of which" not in r["part"]]
     # each "of which" row right under the part it belongs to
-    parent = {"world:   of which sensed_obstacles": "world: _send_ticks (sensing, build+encode N rx)",
+    parent = {"world:   of which sensed_obstacles": "world: send_rx (sensing, build+encode N rx)",
               "agent:   of which inputs()": "agent: on_rx (table, inputs, one_agent_command, next)",
               "agent:   of which one_agent_command": "agent: on_rx (table, inputs, one_agent_command, next)"}
     for child in ("agent:   of which inputs()", "agent:   of which one_agent_command", "world:   of which sensed_obstacles"):
@@ -251,9 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         results = [measure(n, args.ticks) for n in args.agents]
-    except Exception as exc:  # noqa: BLE001 - internal APIs moved: say so in one line
-        print(f"hotspots: the tick's internals changed ({type(exc).__name__}: {exc}); this diagnostic follows the "
-              "one-round tick (rx -> cmd carrying the next broadcast) of commit 80cd99f and needs updating", file=sys.stderr)
+    except (RuntimeError, AttributeError, TypeError) as exc:  # the core's API moved: say so in one line
+        print(f"hotspots: the tick's pieces changed ({type(exc).__name__}: {exc}); this diagnostic drives "
+              "world/core.py WorldCore and needs updating with it", file=sys.stderr)
         return 2
     from rich.table import Table
 

@@ -1,14 +1,12 @@
 """The agent's transport-free logic (agent/node.py ``AgentBrain``): the messages it builds validate
-against the wire models, leader failover, membership, stale neighbours; and the plain-dict
-messages the world builds (world/node.py) validate too, with the world driven in-process by
-fake publishers that hand every message to real AgentBrains."""
+against the wire models, leader failover, membership, stale neighbours; and the messages the
+world builds validate too, with the transport-free world core (world/core.py) driven tick by
+tick and every message handed to real AgentBrains."""
 
 from __future__ import annotations
 
 import math
-import queue
-import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
@@ -17,6 +15,7 @@ import pytest
 from licm_swarm import engine, wire
 from licm_swarm.agent.node import AgentBrain
 from licm_swarm.world import physics
+from licm_swarm.world.core import WorldCore
 from licm_swarm.scenarios import resolve
 
 
@@ -268,11 +267,8 @@ def test_membership_of_itself_and_unknown_ids_is_ignored(triangle):
 
 
 def test_failover_matches_the_world_rule(triangle):
-    # the world's World.leader and every agent's AgentBrain.leader must agree on who leads
-    from licm_swarm.world.node import World
-    from licm_swarm.zsession import Endpoints
-
-    world = World(triangle, "unit", Endpoints())
+    # the world's WorldCore.leader and every agent's AgentBrain.leader must agree on who leads
+    world = WorldCore(triangle)
     for dead in [(), (3,), (2, 3), (1, 3), (1,), (1, 2)]:
         alive = np.array([i + 1 not in dead for i in range(3)])
         for me in (i + 1 for i in range(3) if alive[i]):
@@ -377,7 +373,8 @@ def test_the_leader_waits_only_for_neighbours_it_hears_now(triangle):
 
 
 # ------------------------------------------------------------------------------------------
-# the world's messages, built by the real World loop with fake publishers
+# the world's messages, built by the transport-free world core (world/core.py) and answered by
+# real AgentBrains
 
 
 class _Payload:
@@ -389,25 +386,23 @@ class _Payload:
 
 
 class _Sample:
+    """A Zenoh sample for the shells' handlers (world/node.py ``Inbox``, agent/node.py ``AgentNode``)."""
+
     def __init__(self, key: str, data: bytes, kind=None) -> None:
         self.key_expr = key
         self.payload = _Payload(data)
         self.kind = kind
 
 
-class _Pub:
-    def __init__(self, put) -> None:
-        self.put = put
-
-
 @dataclass
 class InProcessRun:
-    world: object
+    world: WorldCore
     brains: list[AgentBrain]  # the current brain of each agent (a restart replaces one)
     statuses: list[wire.StatusMsg]
     telemetry: list[dict]
-    code: int
+    reason: str
     trace: list[tuple[int, object, dict | None]]  # (agent id, decoded world message, reply), in order
+    changes: list = field(default_factory=list)  # liveliness changes to apply before the next tick
 
     def q_at(self, k: int) -> np.ndarray:
         """The world's true poses at tick ``k`` as its telemetry reported them."""
@@ -416,90 +411,84 @@ class InProcessRun:
     def received(self, agent: int, cls=wire.RxMsg) -> list:
         return [(m, r) for a, m, r in self.trace if a == agent and isinstance(m, cls)]
 
+    def set_alive(self, agent: int, up: bool) -> None:
+        """A liveliness token appears or goes: the world sees it at the start of the next tick."""
+        self.changes.append(self.world.set_alive(agent, up))
 
-def run_world_in_process(scenario, on_telemetry=None, run_id: str = "unit", threaded: bool = False, tamper=None) -> InProcessRun:
-    """Run World._run_ticks with every publisher replaced by a function: the world's state (tick 0)
-    and rx messages are decoded with wire.decode and fed to one AgentBrain per agent, whose replies
-    (pose(0), then cmd(k) with the next broadcast) go back through the world's own Inbox.offer.
 
-    The world opens the round before it publishes and then blocks in Inbox.wait for the commands;
-    ``threaded=False`` answers inside ``put`` (the reply is in the inbox before ``put`` returns),
-    ``threaded=True`` answers from one worker thread (in order), so the world really waits and is
-    woken by the offers, as with Zenoh callbacks.  ``on_telemetry(world, run, {"k": k})`` runs in
-    the world's thread between ticks k and k + 1 - every command of tick k is in, nothing of tick
-    k + 1 is out (the world publishes tick k's telemetry later, while the agents compute k + 1);
-    ``tamper(agent, reply)`` may replace a reply on its way to the world (the trace keeps the original)."""
-    from licm_swarm.world.node import World
-    from licm_swarm.zsession import Endpoints
+def run_world_in_process(scenario, on_telemetry=None, tamper=None, use_step: bool = False) -> InProcessRun:
+    """Drive a :class:`WorldCore` tick by tick, as the world process does but without transport:
+    its state(0) and rx messages are decoded with wire.decode and fed to one AgentBrain per agent,
+    whose replies (pose(0), then cmd(k) with the next broadcast) are decoded as the world's inbox
+    decodes them and handed back to the core.
 
-    world = World(scenario, run_id, Endpoints(), startup_timeout=5.0)
-    keys = world.keys
-    n = world.form.n
-    run = InProcessRun(world, [AgentBrain(scenario, a) for a in range(1, n + 1)], [], [], -1, [])
-    failures: list[BaseException] = []
+    ``on_telemetry(world, run, {"k": k})`` runs between ticks k and k + 1 - every command of tick
+    k is in, nothing of tick k + 1 is out; liveliness changes it makes (``run.set_alive``) are
+    applied before tick k + 1 opens.  ``tamper(agent, reply)`` may replace a reply on its way to
+    the world (the trace keeps the original).  ``use_step`` drives the core with
+    :meth:`WorldCore.step` (no membership changes then)."""
+    statuses: list[wire.StatusMsg] = []
+    core = WorldCore(scenario, status=lambda kind, **f: statuses.append(wire.decode(wire.encode_status(kind, **f), wire.StatusMsg)))
+    n = core.form.n
+    run = InProcessRun(core, [AgentBrain(scenario, a) for a in range(1, n + 1)], statuses, [], "", [])
+    core.apply_membership([core.set_alive(a, True) for a in range(1, n + 1)], -1)  # the start-up tokens
 
-    def answer(a: int, cls, handler, reply_key, data: bytes) -> None:
-        msg = wire.decode(data, cls, agent_from_key=a)  # raises on a bad world message
-        reply = handler(run.brains[a - 1], msg)
+    def answer(i: int, cls, handler, decode, payload: bytes):
+        a = i + 1
+        msg = wire.decode(payload, cls, agent_from_key=a)  # raises on a bad world message
+        reply = handler(run.brains[i], msg)
         run.trace.append((a, msg, reply))
         if reply is not None and tamper is not None:
             reply = tamper(a, reply)
-        if reply is not None:
-            world.inbox.offer(_Sample(reply_key(a), wire.encode_raw(reply)))
+        return None if reply is None else decode(wire.encode_raw(reply), a)
 
-    work: queue.Queue = queue.Queue()
+    poses = {}
+    for i, payload in core.state_messages():
+        pose = answer(i, wire.StateMsg, lambda b, m: b.on_state(m), lambda p, a: wire.decode(p, wire.PoseMsg, a), payload)
+        if pose is not None:
+            poses[i + 1] = pose
+    core.first_poses(poses)
+    core.running = True
 
-    def worker() -> None:
-        while (item := work.get()) is not None:
-            try:
-                answer(*item)
-            except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
-                failures.append(exc)
-                with world.inbox.cond:  # let the world run out instead of waiting for deadlines
-                    world.inbox.dead.update(range(1, n + 1))
-                    world.inbox.cond.notify_all()
+    def commands(rx: list[tuple[int, bytes]]) -> dict:
+        cmds = {}
+        for i, payload in rx:
+            c = answer(i, wire.RxMsg, lambda b, m: b.on_rx(m), wire.decode_cmd, payload)
+            if c is not None:
+                cmds[i + 1] = c
+        return cmds
 
-    def to_agent(a: int, cls, handler, reply_key) -> _Pub:
-        if threaded:
-            return _Pub(lambda data: work.put((a, cls, handler, reply_key, data)))
-        return _Pub(lambda data: answer(a, cls, handler, reply_key, data))
+    def telemetry(payload: bytes | None) -> None:
+        if payload is not None:
+            run.telemetry.append(msgpack.unpackb(payload))
 
-    def status(data: bytes) -> None:
-        msg = wire.decode(data, wire.StatusMsg)
-        run.statuses.append(msg)
-        if msg.kind == "done":
-            world.stop_requested.set()  # the supervisor's "stop" after the done status
-
-    def tel(data: bytes) -> None:
-        run.telemetry.append(msgpack.unpackb(data))
-
-    apply_membership = world._apply_membership
-
-    def between_ticks(tick: int) -> None:  # the world calls this first thing in every tick
-        if on_telemetry is not None and tick >= 1:
-            on_telemetry(world, run, {"k": tick - 1})
-        apply_membership(tick)
-
-    world._apply_membership = between_ticks
-
-    world.pub_state = [to_agent(a, wire.StateMsg, lambda b, m: b.on_state(m), keys.pose) for a in range(1, n + 1)]
-    world.pub_rx = [to_agent(a, wire.RxMsg, lambda b, m: b.on_rx(m), keys.cmd) for a in range(1, n + 1)]
-    world.pub_tel = _Pub(tel)
-    world.pub_status = _Pub(status)
-    world.alive[:] = True
-    world.ever_alive[:] = True
-    world.started.set()
-    thread = threading.Thread(target=worker, daemon=True)
-    if threaded:
-        thread.start()
-    try:
-        run.code = world._run_ticks()
-    finally:
-        if threaded:
-            work.put(None)
-            thread.join(10.0)
-    if failures:
-        raise failures[0]
+    if use_step:
+        cmds: dict = {}
+        while True:
+            rx, tel = core.step(cmds)
+            telemetry(tel)
+            if not rx:
+                break
+            cmds = commands(rx)
+        run.reason = core.end_reason
+    else:
+        while True:
+            if on_telemetry is not None and core.tick >= 1:
+                on_telemetry(core, run, {"k": core.tick - 1})
+            changes, run.changes = run.changes, []
+            core.apply_membership(changes, core.tick)
+            opened = core.open_tick()
+            if opened is None:
+                run.reason = core.end_reason
+                break
+            rx: list[tuple[int, bytes]] = []
+            core.send_rx(opened, lambda i, payload: rx.append((i, payload)))
+            telemetry(core.take_telemetry())
+            run.reason = core.close_tick(commands(rx))
+            if run.reason:
+                break
+        telemetry(core.take_telemetry())
+    telemetry(core.final_telemetry([]))
     return run
 
 
@@ -509,16 +498,15 @@ def expected_obs(scenario, q, bodies=()) -> list[tuple[float, float]]:
     return [p for p in points if np.linalg.norm(np.array(p) - np.array(q)) <= scenario.limits.sensing_range]
 
 
-@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
-def test_world_messages_validate_and_the_loop_matches_the_engine(threaded):
+@pytest.mark.parametrize("use_step", [False, True], ids=["phases", "step"])
+def test_world_messages_validate_and_the_loop_matches_the_engine(use_step):
     s = resolve(shape="triangle", overrides=["stop.k_max=40"])
-    run = run_world_in_process(s, threaded=threaded)
+    run = run_world_in_process(s, use_step=use_step)
     world, brains, n = run.world, run.brains, 3
-    assert run.code == 0
-    assert [m.kind for m in run.statuses] == ["running", "done"]
-    assert run.statuses[-1].reason == "k_max" and run.statuses[-1].ticks == 40
-    assert sum(world.inbox.rejects.values()) == 0, world.inbox.rejects
-    assert not world.inbox.late
+    assert run.reason == "k_max" and world.tick == 40
+    assert run.statuses == []  # no membership change, no channel fault
+    assert sum(world.rejects.values()) == 0, world.rejects
+    assert world.late_cmds == 0
     assert all(sum(b.rejects.values()) == 0 for b in brains), [b.rejects for b in brains]
     assert all(b.tick == b.answered == 39 for b in brains)
     assert [t["k"] for t in run.telemetry] == list(range(41))  # one per tick and the final pose row
@@ -580,30 +568,27 @@ def test_world_rx_messages_carry_the_pose_and_sensed_obstacles():
         assert run.brains[a - 1].inputs().q == got[-1][0].q
 
 
-@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
-def test_world_and_agents_fail_over_together_when_the_leader_dies(threaded):
+def test_world_and_agents_fail_over_together_when_the_leader_dies():
     # at the telemetry of tick 10 the leader's liveliness token goes away: from tick 11 on the
     # world reports agent_down (a valid StatusMsg), names agent 2 the leader, stops sending to
     # agent 3, drops its last broadcast and reports its body to the others as an obstacle
-    import zenoh
-
     s = resolve(shape="triangle", overrides=["stop.k_max=30"])
 
     def kill_leader_at_10(world, run, record):
         if record["k"] == 10:
-            world._on_alive(_Sample(world.keys.alive_agent(3), b"", kind=zenoh.SampleKind.DELETE))
+            run.set_alive(3, False)
             for b in run.brains:
                 b.on_membership(3, False)
 
-    run = run_world_in_process(s, kill_leader_at_10, threaded=threaded)
+    run = run_world_in_process(s, kill_leader_at_10)
     world, brains, telemetry = run.world, run.brains, run.telemetry
-    assert run.code == 0
+    assert run.reason == "k_max"
     downs = [m for m in run.statuses if m.kind == "agent_down"]
     assert len(downs) == 1 and downs[0].model_extra["agent"] == 3 and downs[0].model_extra["tick"] == 11
     assert [t["leader"] for t in telemetry[:11]] == [2] * 11
     assert all(t["leader"] == 1 for t in telemetry[11:])
     assert brains[0].leader() == brains[1].leader() == 1
-    assert sum(world.inbox.rejects.values()) == 0 and not world.inbox.late
+    assert sum(world.rejects.values()) == 0 and world.late_cmds == 0
     # no rx to the dead agent after its death; its last command (tick 10) was applied
     assert [m.k for m, _ in run.received(3)] == list(range(11))
     assert brains[2].answered == 10
@@ -624,26 +609,23 @@ def test_world_and_agents_fail_over_together_when_the_leader_dies(threaded):
     assert all(m.obs[-1] == body for m in sensed_by)
 
 
-@pytest.mark.parametrize("threaded", [False, True], ids=["sync", "thread"])
-def test_a_restarted_agent_rejoins_with_rx_only(threaded):
+def test_a_restarted_agent_rejoins_with_rx_only():
     # agent 1's process dies at the telemetry of tick 10 and a new one (a fresh AgentBrain, no
     # memory) is up at the telemetry of tick 14: the world sends it rx(15) and nothing else, the
     # fresh brain answers it, and its broadcasts, counted from 1 again, are relayed; the relay's
     # gap count starts over with the new process (one broadcast of the new process is lost)
-    import zenoh
-
     s = resolve(shape="triangle", overrides=["stop.k_max=30"])
     old: list[AgentBrain] = []
 
     def crash_and_restart(world, run, record):
         if record["k"] == 10:
             old.append(run.brains[0])
-            world._on_alive(_Sample(world.keys.alive_agent(1), b"", kind=zenoh.SampleKind.DELETE))
+            run.set_alive(1, False)
             for b in run.brains[1:]:
                 b.on_membership(1, False)
         elif record["k"] == 14:
             run.brains[0] = AgentBrain(s, 1)
-            world._on_alive(_Sample(world.keys.alive_agent(1), b"", kind=zenoh.SampleKind.PUT))
+            run.set_alive(1, True)
             for b in run.brains[1:]:
                 b.on_membership(1, True)
 
@@ -652,12 +634,12 @@ def test_a_restarted_agent_rejoins_with_rx_only(threaded):
             return {key: value for key, value in reply.items() if key != "next"}  # a valid cmd without a broadcast
         return reply
 
-    run = run_world_in_process(s, crash_and_restart, threaded=threaded, tamper=lose_the_broadcast_for_18)
+    run = run_world_in_process(s, crash_and_restart, tamper=lose_the_broadcast_for_18)
     world, telemetry = run.world, run.telemetry
-    assert run.code == 0
+    assert run.reason == "k_max"
     events = [(m.kind, m.model_extra["agent"], m.model_extra["tick"]) for m in run.statuses if m.kind.startswith("agent_")]
     assert events == [("agent_down", 1, 11), ("agent_up", 1, 15)]
-    assert sum(world.inbox.rejects.values()) == 0 and not world.inbox.late
+    assert sum(world.rejects.values()) == 0 and world.late_cmds == 0
     assert all(sum(b.rejects.values()) == 0 for b in run.brains + old)
     gaps = [np.frombuffer(t["uplink_gaps"], "<i8").tolist() for t in telemetry]
     assert gaps[19] == [1, 0, 0]  # seq 3 (made at 17 for 18) never reached the relay: 2, then 4

@@ -59,7 +59,7 @@ def test_a_command_for_agent_n_plus_1_is_a_bad_key_and_never_reaches_an_array():
     w.inbox.offer(_Sample(f"{w.keys.prefix}/agent/1/other", cmd(1, 3)))
     assert w.inbox.rejects == {"bad_key": 4 + len(ODD_IDS) + 1}
     assert not w.inbox.round.got and not w.inbox.late_cmds and not w.inbox.late
-    late_delivered, late_broadcasts = w._take_late_commands({})
+    late_delivered, late_broadcasts = w.core.take_late_commands(w._late_commands())
     assert not late_delivered.any() and not late_broadcasts.any()
 
 
@@ -106,13 +106,13 @@ def test_odd_liveliness_tokens_are_counted_and_change_no_membership():
 def test_the_world_ignores_a_sequence_that_goes_backwards_or_jumps_too_far():
     w = square_world()
     b = lambda s, tick, seq: Broadcast(s, tick, seq, (0.0, 0.0))  # noqa: E731
-    gaps, kept = w._sequence_gaps([b(0, 0, 1), b(1, 0, 1)])
+    gaps, kept = w.core.sequence_gaps([b(0, 0, 1), b(1, 0, 1)])
     assert len(kept) == 2 and not gaps.any()
-    gaps, kept = w._sequence_gaps([b(0, 1, 3), b(1, 1, 1)])  # 0: one lost; 1: replayed
+    gaps, kept = w.core.sequence_gaps([b(0, 1, 3), b(1, 1, 1)])  # 0: one lost; 1: replayed
     assert [x.sender for x in kept] == [0] and gaps.tolist() == [1, 0, 0, 0]
-    gaps, kept = w._sequence_gaps([b(1, 2, 1 << 62), b(2, 2, 0)])  # far too far; seq 0 is never sent
+    gaps, kept = w.core.sequence_gaps([b(1, 2, 1 << 62), b(2, 2, 0)])  # far too far; seq 0 is never sent
     assert kept == [] and w.inbox.rejects["bad_seq"] == 3
-    gaps, kept = w._sequence_gaps([b(1, 3, 2)])  # the real stream goes on
+    gaps, kept = w.core.sequence_gaps([b(1, 3, 2)])  # the real stream goes on
     assert len(kept) == 1 and gaps[1] == 0
 
 
@@ -140,8 +140,8 @@ def test_the_agent_counts_odd_tokens_and_ignores_ticks_past_the_run(tmp_path):
 def telemetry(w: World, tick: int) -> bytes:
     n = w.form.n
     z = np.zeros(n)
-    return w._telemetry(tick, n - 1, w.q, np.zeros((n, 2)), z, np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool), None,
-                        np.zeros((n, n), np.uint8), np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64))
+    return w.core.telemetry(tick, n - 1, w.core.q, np.zeros((n, 2)), z, np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool), None,
+                             np.zeros((n, n), np.uint8), np.full((n, n), -1, np.int32), [], 0.0, np.zeros(n, np.int64))
 
 
 def test_the_supervisor_takes_telemetry_in_order_and_resyncs_only_on_a_run_of_ticks():
