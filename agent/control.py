@@ -31,11 +31,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from licm_swarm.geometry import clear_goal, norm2, saturate, saturate_one
 from licm_swarm.geometry import norm_one as _norm
+
+if TYPE_CHECKING:  # the law takes the scenario's numbers; it imports nothing of the configuration
+    from licm_swarm.config import Scenario
 
 FloatArray = np.ndarray
 
@@ -95,7 +99,7 @@ class LawParams:
         return self.law == "licm" and self.velocity_window > 0 and self.feedforward_gain > 0
 
     @classmethod
-    def from_scenario(cls, scenario) -> LawParams:  # noqa: ANN001 - avoids importing config here
+    def from_scenario(cls, scenario: Scenario) -> LawParams:
         g, s, c = scenario.gains, scenario.srm, scenario.control
         return cls(
             epsilon=g.epsilon,
@@ -233,7 +237,8 @@ class SrmState:
         return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)), anchor, age, np.zeros(n, dtype=bool))
 
     def take(self, index: np.ndarray) -> SrmState:
-        return SrmState(self.stuck[index], self.hold[index], self.direction[index], self.anchor[index], self.age[index], self.repelled[index])
+        return SrmState(self.stuck[index], self.hold[index], self.direction[index], self.anchor[index], self.age[index],
+                        self.repelled[index])
 
 
 def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) -> np.ndarray:

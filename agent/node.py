@@ -17,6 +17,7 @@ hand-off to another Python thread; no numpy on that path (its per-call cost exce
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
@@ -27,13 +28,15 @@ from typing import NamedTuple
 
 import zenoh
 
-from licm_swarm import wire
+from licm_swarm import logs, wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child, settle_heap
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
+
+log = logging.getLogger("licm_swarm.agent")
 
 
 class AgentInputs(NamedTuple):
@@ -246,10 +249,12 @@ class AgentNode:
             self.stop.set()  # the world is gone: nothing left to do
 
     def run(self) -> int:
+        if not logging.getLogger("licm_swarm").handlers:  # `licm-swarm agent` runs this without main()
+            logs.configure(f"agent {self.brain.id}")
         try:
             session = open_session(self.endpoints)
         except zenoh.ZError as exc:
-            print(f"licm-swarm agent {self.brain.id}: cannot open Zenoh session: {exc}", file=sys.stderr)
+            log.error("agent %d: cannot open Zenoh session: %s", self.brain.id, exc)
             return 3
         with session:
             self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
@@ -294,12 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", action="append", default=[])
     parser.add_argument("--rejoin", action="store_true", help="restarted after a crash: learn who is alive first")
     args = parser.parse_args(argv)
+    logs.configure(f"agent {args.id}")
     become_supervised_child()
     try:
         scenario = load_json(args.scenario)
         node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.rejoin)
     except (ConfigError, ValueError) as exc:
-        print(f"licm-swarm agent: error: {exc}", file=sys.stderr)
+        log.error("%s", exc)
         return 2
     for sig in (signal.SIGTERM, signal.SIGINT):
         if signal.getsignal(sig) is not signal.SIG_IGN:

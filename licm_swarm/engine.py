@@ -17,9 +17,9 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
+from licm_swarm import geometry
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import Scenario
-from licm_swarm import geometry
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import leader_goal, stop_reached, update_heading
 from licm_swarm.world import physics
@@ -200,11 +200,13 @@ class Engine:
     def final_record(self) -> TickRecord:
         n = self.form.n
         return TickRecord(
-            self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm.hold > 0, np.zeros(n, dtype=bool), self.form.leader
+            self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm.hold > 0, np.zeros(n, dtype=bool),
+            self.form.leader,
         )
 
 
-def run(scenario: Scenario, on_tick: Callable[[TickRecord], None] | None = None, should_stop: Callable[[], bool] | None = None) -> EngineResult:
+def run(scenario: Scenario, on_tick: Callable[[TickRecord], None] | None = None,
+        should_stop: Callable[[], bool] | None = None) -> EngineResult:
     """Run to arrival or ``k_max``; ``on_tick`` sees every tick including the final pose."""
     engine = Engine(scenario)
     reason = None

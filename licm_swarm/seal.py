@@ -13,9 +13,12 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from licm_swarm.config import Scenario, scenario_to_dict
+
+if TYPE_CHECKING:  # the sessions' types only: the seal itself is plain hashing
+    import zenoh
 
 
 @dataclass(frozen=True)
@@ -62,17 +65,17 @@ def key(prefix: str, role: str) -> str:
     return f"{prefix}/scenario/{role}"
 
 
-def declare(session, prefix: str, seal: ScenarioSeal):  # noqa: ANN001, ANN201 - zenoh.Session, zenoh.Queryable
+def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Queryable:
     """Answer seal queries for this role for as long as the returned queryable lives."""
     payload = seal.payload()
 
-    def answer(query) -> None:  # noqa: ANN001 - zenoh.Query
+    def answer(query: zenoh.Query) -> None:
         query.reply(key(prefix, seal.role), payload)
 
     return session.declare_queryable(key(prefix, seal.role), answer)
 
 
-def check(session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:  # noqa: ANN001
+def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:
     """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer."""
     problems: dict[str, str] = {}
     seen: set[str] = set()

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, NamedTuple
 import msgpack
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr, ValidationError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[1] = 1
 MAX_PAYLOAD = 1 << 20  # 1 MiB: no legitimate message comes near it
 MAX_AGENTS = 100_000
 RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -225,7 +225,7 @@ class StatusMsg(BaseModel):
     ticks: Count = 0
 
 
-MESSAGE_TYPES: dict[str, type[_Msg]] = {
+MESSAGE_TYPES: dict[str, type[BaseModel]] = {
     "state": StateMsg,
     "rx": RxMsg,
     "pose": PoseMsg,
@@ -389,7 +389,7 @@ def unpack(payload: bytes) -> Any:
         raise Reject("undecodable", type(exc).__name__) from None
 
 
-def decode(payload: bytes, expected: type[_Msg], agent_from_key: int | None = None) -> Any:
+def decode(payload: bytes, expected: type[BaseModel], agent_from_key: int | None = None) -> Any:
     """Decode and validate one payload as ``expected``; raise :class:`Reject` on anything wrong."""
     data = unpack(payload)
     if not isinstance(data, dict):

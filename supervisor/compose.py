@@ -154,6 +154,8 @@ def header(scenario: Scenario, generator_args: list[str], run_id: str) -> str:
 def render(doc: Yaml, head: str = "") -> str:
     """YAML text of ``doc``: block mappings, flow lists of scalars, plain or JSON-quoted scalars."""
     out: list[str] = [head] if head else []
+    if not isinstance(doc, dict):
+        raise TypeError(f"a YAML document is a mapping, not {type(doc).__name__}")
     _emit_mapping(doc, 0, out)
     return "".join(out)
 

@@ -97,13 +97,14 @@ def cli_faults(
         # that is possible (p <= 0.8), longer bursts above
         p_bg = min(0.25, 1.0 - p)
         p_gb = min(1.0, p * p_bg / (1.0 - p))
-        out.append((f"--burst {burst!r}", _fault("--burst", burst, kind="burst", p_good_bad=p_gb, p_bad_good=p_bg, loss_bad=1.0, start=start, end=end)))
+        out.append((f"--burst {burst!r}", _fault("--burst", burst, kind="burst", p_good_bad=p_gb, p_bad_good=p_bg, loss_bad=1.0,
+                                                 start=start, end=end)))
     for text in partitions:
         try:
             ids, window = text.split("@", 1) if "@" in text else (text, "0")
-            start, _, end = window.partition(":")
+            first, _, after = window.partition(":")
             agents = [int(a) for a in ids.split(",") if a]
-            fault = _fault("--partition", text, kind="partition", agents=agents, start=int(start), end=int(end) if end else None)
+            fault = _fault("--partition", text, kind="partition", agents=agents, start=int(first), end=int(after) if after else None)
         except ValueError:
             raise ConfigError(f"--partition {text!r}: expected IDS@START:END, e.g. 1,2@100:200") from None
         out.append((f"--partition {text!r}", fault))
@@ -175,7 +176,7 @@ class ProcessFaults:
         for pf in self.pending:
             f = pf.fault
             if not pf.done and pf.agent is None and tick >= f.start:
-                pf.agent = leader_id if f.target == "leader" else int(f.target)
+                pf.agent = leader_id if f.target == "leader" else int(str(f.target))
                 if f.kind == "crash":
                     self.kill_times[pf.agent] = time.time()
                     alive = self.signal_agent(pf.agent, signal.SIGKILL)
@@ -213,7 +214,8 @@ class ProcessFaults:
         for pf in self.pending:
             if pf.done or pf.fault.kind != "freeze" or pf.agent is None:
                 continue
-            if (pf.resume_at is not None and now >= pf.resume_at) or (pf.resume_tick is not None and tick is not None and tick >= pf.resume_tick):
+            by_time = pf.resume_at is not None and now >= pf.resume_at
+            if by_time or (pf.resume_tick is not None and tick is not None and tick >= pf.resume_tick):
                 self.signal_agent(pf.agent, signal.SIGCONT)
                 self.log("resume", tick if tick is not None else -1, agent=pf.agent, signal="SIGCONT")
                 pf.done = True

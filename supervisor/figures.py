@@ -68,8 +68,8 @@ def apf_active(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.nda
 
     tree = cKDTree(q[live])
     for a, b in tree.query_pairs(reach_agent * (1 + 1e-9)):
-        d = float(geometry.norm2(q[live[a]] - q[live[b]]))
-        if 0.0 < d <= reach_agent:
+        dist = float(geometry.norm2(q[live[a]] - q[live[b]]))
+        if 0.0 < dist <= reach_agent:
             out[live[a]] = out[live[b]] = True
     if len(sources):
         for a, near in enumerate(cKDTree(sources).query_ball_point(q[live], reach_obs * (1 + 1e-9))):

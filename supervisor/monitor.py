@@ -340,22 +340,25 @@ class LinkStats:
         """``links.csv`` (per link totals) and ``links.npz`` (per-tick in-range, delivered and age grids)."""
         rows = self.per_link(in_flight)
         with open(run_dir / "links.csv", "w", newline="", encoding="utf-8") as f:
-            w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "late", "injected_loss", "incidental_loss", "loss_rate"])
+            w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "late", "injected_loss", "incidental_loss",
+                                              "loss_rate"])
             w.writeheader()
             w.writerows(rows)
-        np.savez_compressed(
-            run_dir / "links.npz",
-            tick=np.array(self.ticks, dtype=np.int64),
+        arrays: dict[str, Any] = {
+            "tick": np.array(self.ticks, dtype=np.int64),
             **self.log(),
-            sent=self.sent, dropped=self.dropped, delivered_total=self.delivered, late_total=self.late, uplink_lost=self.uplink_lost,
-        )
+            "sent": self.sent, "dropped": self.dropped, "delivered_total": self.delivered, "late_total": self.late,
+            "uplink_lost": self.uplink_lost,
+        }
+        np.savez_compressed(run_dir / "links.npz", **arrays)
 
 
 def counts_by_reason(value: Any) -> dict[str, int]:
     """A reject-count map from the network (``{reason: count}``), keeping only well-formed entries."""
     if not isinstance(value, dict):
         return {}
-    return {k: v for k, v in value.items() if type(k) is str and len(k) <= wire.REASON_MAX_LENGTH and type(v) is int and 0 <= v <= wire.COUNT_MAX}
+    return {k: v for k, v in value.items()
+            if type(k) is str and len(k) <= wire.REASON_MAX_LENGTH and type(v) is int and 0 <= v <= wire.COUNT_MAX}
 
 
 class Intake:
@@ -444,7 +447,7 @@ class Intake:
             elif (msg.kind, index) in self.fault_events:
                 reason = "duplicate"
             else:
-                self.fault_events.add((msg.kind, index))
+                self.fault_events.add((msg.kind, index))  # type: ignore[arg-type]  # an int: describe() found it
         if reason is not None:
             self.rejects[reason] += 1
             return None
@@ -452,7 +455,8 @@ class Intake:
 
     def fault_fields(self, msg: wire.StatusMsg) -> dict[str, Any]:
         """The event of an accepted ``fault_start`` / ``fault_end`` status, from the schedule."""
-        return {"index": msg.model_extra["index"], **(self.conditions.describe(msg.model_extra["index"]) or {})}
+        extra = msg.model_extra or {}
+        return {"index": extra["index"], **(self.conditions.describe(extra["index"]) or {})}
 
     def token(self, key: str, up: bool) -> int | None:
         """The agent id of an agent's token, ``None`` for the world's and for tokens of no agent of

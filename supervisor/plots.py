@@ -28,7 +28,7 @@ import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import matplotlib
 
@@ -38,6 +38,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
+from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
@@ -305,9 +306,9 @@ class _Run:
         n, lead = self.n, self.start_leader
         followers = [i for i in range(n) if i != lead]
         if len(followers) <= 9:
-            palette = [c for j, c in enumerate(matplotlib.colormaps["tab10"].colors) if j != 3]  # no red
+            palette = [c for j, c in enumerate(cast(list, cast(ListedColormap, matplotlib.colormaps["tab10"]).colors)) if j != 3]  # no red
         elif len(followers) <= 18:
-            palette = [c for j, c in enumerate(matplotlib.colormaps["tab20"].colors) if j not in (6, 7)]
+            palette = [c for j, c in enumerate(cast(list, cast(ListedColormap, matplotlib.colormaps["tab20"]).colors)) if j not in (6, 7)]
         else:
             cmap = matplotlib.colormaps["viridis"]
             palette = [cmap(x) for x in np.linspace(0.0, 0.9, len(followers))]
@@ -344,7 +345,8 @@ def _load(run_dir: Path) -> _Run:
 
 def _save(fig: Figure, path: Path, tight: bool = False) -> Path:
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=DPI, **({"bbox_inches": "tight", "pad_inches": 0.12} if tight else {}))
+    extra: dict[str, Any] = {"bbox_inches": "tight", "pad_inches": 0.12} if tight else {}
+    fig.savefig(path, dpi=DPI, **extra)
     fig.clear()
     return path
 
@@ -437,7 +439,8 @@ def _markers(ax: Axes, run: _Run, srm: list[tuple[int, int]], collisions: list[t
     if srm:
         pts = np.array([q[r, a] for r, a in srm])
         ax.scatter(pts[:, 0], pts[:, 1], marker="^", s=42 * size, c=SRM_MARKER_COLOR, edgecolors="black", linewidths=0.8, zorder=8)
-        handles.append(Line2D([], [], ls="", marker="^", mfc=SRM_MARKER_COLOR, mec="black", mew=0.8, ms=7, label=f"SRM trigger ({len(srm)})"))
+        handles.append(Line2D([], [], ls="", marker="^", mfc=SRM_MARKER_COLOR, mec="black", mew=0.8, ms=7,
+                              label=f"SRM trigger ({len(srm)})"))
     pts = np.array([q[r, int(ev["agent"]) - 1] for r, ev in collisions if "agent" in ev]).reshape(-1, 2)
     if len(pts):
         ax.scatter(pts[:, 0], pts[:, 1], marker="o", s=60 * size, facecolors="none", edgecolors=COLLISION_COLOR, linewidths=1.4, zorder=8)
@@ -546,7 +549,7 @@ def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray],
     if crowded > 0.02:  # no free corner: an inset would hide part of the paths
         return
     # room for the inset's title above it (in axes fractions: a short axes needs more of its height)
-    fig = ax.get_figure()
+    fig = cast("Figure | None", ax.get_figure())
     height_pt = ax.get_position().height * fig.get_size_inches()[1] * 72.0 if fig is not None else 300.0
     title_room = 16.0 / max(height_pt, 1.0)
     # leave room for the inset's own tick labels (left and below it) inside the main axes
@@ -554,7 +557,7 @@ def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray],
     y0 = 0.07 if "lower" in corner else 0.985 - title_room - size
     if y0 < 0.07:  # the axes is too short for an inset with its title inside it
         return
-    axins = ax.inset_axes([x0, y0, size, size])
+    axins = ax.inset_axes((x0, y0, size, size))
     _draw_obstacles(axins, run, size=40)
     _paths(axins, run, colors, lw=1.1, labels=False)
     _draw_outline(axins, run, row, colors, alpha=0.9, dot=16)
@@ -594,12 +597,13 @@ def plot_scenes(run: _Run, path: Path) -> Path:
         _draw_commands(ax, run, k, half)
         hot = np.flatnonzero(traj.alive[k] & traj.srm_active[k])
         if len(hot):
-            ax.scatter(traj.q[k, hot, 0], traj.q[k, hot, 1], s=170, facecolors="none", edgecolors=SRM_MARKER_COLOR, linewidths=2.5, zorder=4)
+            ax.scatter(traj.q[k, hot, 0], traj.q[k, hot, 1], s=170, facecolors="none", edgecolors=SRM_MARKER_COLOR, linewidths=2.5,
+                       zorder=4)
         lost = np.flatnonzero(~traj.alive[k])
         if len(lost):
             ax.scatter(traj.q[k, lost, 0], traj.q[k, lost, 1], marker="X", s=110, c="white", edgecolors="black", linewidths=1.3, zorder=9)
         if run.n <= 12:
-            for i in np.flatnonzero(traj.alive[k]):
+            for i in np.flatnonzero(traj.alive[k]).tolist():
                 name = "Leader" if i == traj.leader[k] else f"R{i + 1}"
                 ax.annotate(name, traj.q[k, i], xytext=(-5, 6), textcoords="offset points", fontsize=7.5, ha="right",
                             color="0.15", zorder=9)
@@ -717,9 +721,9 @@ def _event_marks(ax1: Axes, ax2: Axes, ax3: Axes, run: _Run) -> None:
                     label=f"SRM trigger ({len(srm)})" if ax is ax1 else None, zorder=5)
         for row, _ in event_rows(t, run.events, "arrival")[:1]:
             ax.axvline(t[row], color="green", lw=1.0, ls="--", label=f"arrival k={t[row]}" if ax is ax2 else None)
-        for m, (row, ev) in enumerate(event_rows(t, run.events, "collision")):
+        for m, (row, _ev) in enumerate(event_rows(t, run.events, "collision")):
             ax.axvline(t[row], color=COLLISION_COLOR, lw=0.8, alpha=0.6, label="collision" if ax is ax3 and m == 0 else None)
-        for m, (a, row) in enumerate(death_rows(traj.alive).items()):
+        for m, row in enumerate(death_rows(traj.alive).values()):
             ax.axvline(t[row], color="black", lw=1.0, ls="-.", label="agent lost" if ax is ax1 and m == 0 else None)
         for m, row in enumerate(_handover_rows(traj.leader)):
             ax.axvline(t[row], color=LEADER_COLOR, lw=1.0, ls="-.", label="leader handover" if ax is ax2 and m == 0 else None)

@@ -22,7 +22,7 @@ import numpy as np
 
 from licm_swarm.config import load_json
 from licm_swarm.engine import TickRecord
-from licm_swarm.supervisor.results import RunWriter, _write_json, load_trajectory, read_events
+from licm_swarm.supervisor.results import RunWriter, Trajectory, _write_json, load_trajectory, read_events
 
 
 class RepairError(ValueError):
@@ -50,7 +50,7 @@ def _csv_ticks(run_dir: Path) -> int | None:
     return int(traj.tick[-1]) if len(traj.tick) else None
 
 
-def load_trajectory_csv(run_dir: Path):  # noqa: ANN201 - results.Trajectory
+def load_trajectory_csv(run_dir: Path) -> Trajectory:
     """The streamed trajectory, whatever trajectory.npz says (it may be missing or older)."""
     npz = run_dir / "trajectory.npz"
     if not npz.exists():

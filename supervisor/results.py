@@ -33,11 +33,11 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.spatial import cKDTree
 
+from licm_swarm import geometry, wire
 from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
-from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
-from licm_swarm import geometry, wire
 from licm_swarm.geometry import BatchContacts, batch_contacts
+from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
 
@@ -206,7 +206,7 @@ def _json_floats_are_repr() -> bool:
     rows = [(7, i, v, 1) for i, v in enumerate(values)]
     try:
         return repr_notation(to_json(rows).decode()) == "[" + ",".join(f"[7,{i},{v!r},1]" for i, v in enumerate(values)) + "]"
-    except Exception:  # noqa: BLE001 - any failure means: not usable
+    except Exception:  # any failure means: not usable
         return False
 
 
@@ -342,14 +342,16 @@ class RunWriter:
         contacts = self._batch_contacts(batch)
         for r, kind, i, j, dist in contacts.new:
             other = {"obstacle": j + 1} if kind == "obstacle" else {"other": j + 1}
-            events.append((r, 1, self._event_line("collision", ticks[r], walls[r], {"agent": i + 1, "with_": kind, "distance": dist, **other})))
+            fields = {"agent": i + 1, "with_": kind, "distance": dist, **other}
+            events.append((r, 1, self._event_line("collision", ticks[r], walls[r], fields)))
         figures = tick_figures(self.scenario, self.form, batch.q, batch.alive, batch.leader)
         goal = self._goal
         for r in range(len(ticks)):
             if not np.array_equal(figures.goal[r], goal):
                 events.append((r, 2, self._event_line("goal_moved", ticks[r], walls[r], {
                     "goal": figures.goal[r].tolist(), "from": goal.tolist(), "target": self.form.target.tolist(),
-                    "reason": "target within rho_m of a sensed obstacle or body" if not np.array_equal(figures.goal[r], self.form.target) else "clear again"})))
+                    "reason": "clear again" if np.array_equal(figures.goal[r], self.form.target)
+                    else "target within rho_m of a sensed obstacle or body"})))
                 goal = figures.goal[r]
         arrival = None
         if self.arrival_tick is None:
@@ -484,7 +486,8 @@ class RunWriter:
         self.flush()
         self._csv_file.close()
         self._events.close()
-        np.savez_compressed(self.dir / "trajectory.npz", **self.arrays())
+        arrays: dict[str, Any] = self.arrays()
+        np.savez_compressed(self.dir / "trajectory.npz", **arrays)
         metrics = {**self.metrics(complete, reason), **(extra or {})}
         _write_json(self.dir / "metrics.json", metrics)
         return metrics
@@ -534,7 +537,7 @@ def load_trajectory(run_dir: Path) -> Trajectory:
 
 def read_events(run_dir: Path) -> list[dict[str, Any]]:
     """Every complete line of ``events.jsonl`` (a torn last line of a crashed run is skipped)."""
-    events = []
+    events: list[dict[str, Any]] = []
     path = Path(run_dir) / "events.jsonl"
     if not path.exists():
         return events

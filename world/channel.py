@@ -12,10 +12,14 @@ from __future__ import annotations
 import operator
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from licm_swarm.geometry import norm2
+
+if TYPE_CHECKING:
+    from licm_swarm.config import FaultConfig
 
 
 @dataclass(frozen=True)
@@ -157,7 +161,7 @@ class LinkConditions:
         if not self.faults and not jitter:
             self._constant = (np.full((n, n), loss), np.full((n, n), delay, dtype=np.int64))
 
-    def _mask(self, fault) -> np.ndarray:  # noqa: ANN001
+    def _mask(self, fault: FaultConfig) -> np.ndarray:
         if fault.kind == "partition":
             group = np.zeros(self.n, dtype=bool)
             group[[a - 1 for a in fault.agents]] = True

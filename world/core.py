@@ -69,7 +69,7 @@ class OpenTick:
     tick: int
     leader: int
     alive: np.ndarray
-    live: set[int]  # agent ids (1-based) asked this tick
+    live: set[Any]  # agent ids (1-based, numpy integers) asked this tick
     uplink_gaps: np.ndarray
     result: TransmitResult
     due: dict[int, list[Broadcast]]
@@ -211,7 +211,7 @@ class WorldCore:
         for f in self.restarts:
             if f.start <= tick and (f.target == str(agent) or (f.target == "leader" and self.leader(was_leader) == agent - 1)):
                 self.restarts.remove(f)
-                self.rejoin_at[agent] = tick + f.restart_after
+                self.rejoin_at[agent] = tick + (f.restart_after or 0)  # restarts hold only faults with one
                 return
 
     def due_rejoins(self, tick: int) -> list[int]:

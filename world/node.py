@@ -252,6 +252,8 @@ class World:
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> int:
+        if not logging.getLogger("licm_swarm").handlers:  # `licm-swarm world` runs this without main()
+            logs.configure("world")
         try:
             session = open_session(self.endpoints)
         except zenoh.ZError as exc:
@@ -379,7 +381,8 @@ class World:
             late_cmds=core.late_cmds, world_rejects=dict(self.inbox.rejects),
             late_answers={str(k): v for k, v in self.inbox.late.items()},
             in_flight=core.channel.in_flight().astype("<i8").tobytes(), sim_time=tick * lim.dt,
-            phase_ms={name: round(x / max(tick, 1) * 1e3, 4) for name, x in zip(("relay", "send", "telemetry", "wait_cmd", "finish"), phase_s)},
+            phase_ms={name: round(x / max(tick, 1) * 1e3, 4)
+                      for name, x in zip(("relay", "send", "telemetry", "wait_cmd", "finish"), phase_s)},
             gc=gc_pauses.summary(), clipped=core.clipped,
             agent_rejects={str(i + 1): dict(r) for i, r in enumerate(core.agent_rejects)},
         )

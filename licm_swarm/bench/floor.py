@@ -30,6 +30,10 @@ import sys
 import threading
 import time
 import uuid
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    import zenoh
 
 HOST = "127.0.0.1"
 
@@ -47,13 +51,13 @@ def endpoints(topology: str, hub: str) -> tuple[list[str], list[str]]:
 # the child processes
 
 
-def _session(args: argparse.Namespace):  # noqa: ANN202
+def _session(args: argparse.Namespace) -> zenoh.Session:
     from licm_swarm.zsession import Endpoints, open_session
 
     return open_session(Endpoints(args.mode, tuple(args.connect), tuple(args.listen)))
 
 
-def _handler(fn, callbacks: str):  # noqa: ANN001, ANN202
+def _handler(fn: Callable[[zenoh.Sample], None], callbacks: str) -> Any:
     """``indirect`` (zenoh-python's default, what the emulator uses): the callback runs in a Python
     thread fed by the network thread; ``direct``: in the network thread itself (one thread hop less)."""
     if callbacks == "indirect":
@@ -67,7 +71,7 @@ def _answer(args: argparse.Namespace) -> int:
     with _session(args) as session:
         pub = session.declare_publisher(f"bench/{args.run}/reply/{args.id}")
 
-        def on_tick(sample) -> None:  # noqa: ANN001 - tiny: echo the payload, nothing else
+        def on_tick(sample: zenoh.Sample) -> None:  # tiny: echo the payload, nothing else
             pub.put(sample.payload)
 
         sub = session.declare_subscriber(f"bench/{args.run}/tick", _handler(on_tick, args.callbacks))
@@ -91,7 +95,7 @@ class _Barrier:
         self.count = 0
         self.stray = 0
 
-    def on_reply(self, sample) -> None:  # noqa: ANN001 - tiny: decode 8 bytes, count, maybe notify
+    def on_reply(self, sample: zenoh.Sample) -> None:  # tiny: decode 8 bytes, count, maybe notify
         k = int.from_bytes(sample.payload.to_bytes(), "little")
         with self.cond:
             if k != self.tick:
@@ -118,7 +122,7 @@ def _publish(args: argparse.Namespace) -> int:
     up: set[str] = set()
     up_cond = threading.Condition()
 
-    def on_alive(sample) -> None:  # noqa: ANN001
+    def on_alive(sample: zenoh.Sample) -> None:
         with up_cond:
             (up.add if sample.kind == zenoh.SampleKind.PUT else up.discard)(str(sample.key_expr))
             up_cond.notify()
@@ -249,6 +253,7 @@ def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int
         lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
 
         def read() -> None:
+            assert pub.stdout is not None
             for line in pub.stdout:
                 lines.put(line.strip())
             lines.put(None)
@@ -270,6 +275,7 @@ def measure(n: int, topology: str = "peer", *, duration: float = 0.0, ticks: int
                 cpu1 = sum(cpu_seconds(pid) or 0.0 for pid in answerers)
                 result = json.loads(line)
         pub.wait(timeout=30)
+        assert pub.stderr is not None
         err = pub.stderr.read()
         dead = [p.pid for p in g.popens[1:] if p.poll() is not None]
         pids = list(g.pids)

@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 
 def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -> dict:
@@ -56,7 +57,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     # "of which" parts, timed inside the real calls (the wrappers cost two perf_counter calls)
     sensed_obstacles = world.sensed_obstacles
 
-    def timed_sensing(alive, bodies):  # noqa: ANN001, ANN202 - a wrapper of WorldCore.sensed_obstacles
+    def timed_sensing(alive: Any, bodies: Any) -> Any:  # a wrapper of WorldCore.sensed_obstacles
         t = pc()
         out = sensed_obstacles(alive, bodies)
         add("world:   of which sensed_obstacles", t)
@@ -65,7 +66,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     world.sensed_obstacles = timed_sensing  # type: ignore[method-assign]
     one_agent_command = agent_node.one_agent_command
 
-    def timed_law(*args):  # noqa: ANN002, ANN202 - a wrapper of one_agent_command
+    def timed_law(*args: Any) -> Any:  # a wrapper of one_agent_command
         t = pc()
         out = one_agent_command(*args)
         add("agent:   of which one_agent_command", t)
@@ -74,7 +75,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     for b in brains:
         inputs = b.inputs
 
-        def timed_inputs(inputs=inputs):  # noqa: ANN001, ANN202 - a wrapper of AgentBrain.inputs
+        def timed_inputs(inputs: Any = inputs) -> Any:  # a wrapper of AgentBrain.inputs
             t = pc()
             out = inputs()
             add("agent:   of which inputs()", t)
@@ -97,6 +98,11 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         if len(world.first_poses(poses)) != n:
             raise RuntimeError(f"tick 0: {len(poses)} of {n} first broadcasts")
         world.running = True
+        rx: list[tuple[int, bytes]] = []  # the rx messages of the tick, as (index, payload)
+
+        def collect(i: int, payload: bytes) -> None:
+            rx.append((i, payload))
+
         for tick in range(warmup_ticks + ticks):
             if tick == warmup_ticks:  # first calls (imports, caches, pydantic) are not the steady state
                 cost.clear()
@@ -109,8 +115,8 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
             add("world: open_tick (leader, gaps, conditions, transmit, due)", t)
             # world: rx(k) to every live agent
             t = pc()
-            rx: list[tuple[int, bytes]] = []
-            given = world.send_rx(opened, lambda i, payload: rx.append((i, payload)))
+            rx.clear()
+            given = world.send_rx(opened, collect)
             add("world: send_rx (sensing, build+encode N rx)", t)
             # agents: rx(k) -> cmd(k) carrying the broadcast for k + 1
             cmds_out = []
@@ -121,6 +127,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
                 add("agent: decode rx", t)
                 t = pc()
                 reply = b.on_rx(msg)
+                assert reply is not None
                 add("agent: on_rx (table, inputs, one_agent_command, next)", t)
                 t = pc()
                 cmds_out.append((b.id, wire.encode_raw(reply)))
@@ -158,7 +165,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         with contextlib.suppress(Exception):  # the figures above matter, not this file
             writer.close(True, "hotspots")
         tmp.cleanup()
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, seconds in cost.items():
         per_tick_us = seconds / ticks * 1e6
         who = name.split(":")[0]
@@ -204,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         for col in ("part", "us/tick", "us/tick/agent"):
             t.add_column(col, justify="left" if col == "part" else "right")
         for row in r["parts"]:
-            t.add_row(row["part"], f"{row['us_per_tick']:.1f}", "" if row["us_per_tick_per_agent"] is None else f"{row['us_per_tick_per_agent']:.1f}")
+            each = row["us_per_tick_per_agent"]
+            t.add_row(row["part"], f"{row['us_per_tick']:.1f}", "" if each is None else f"{each:.1f}")
         t.caption = "totals (us/tick): " + ", ".join(f"{k} {v:.0f}" for k, v in r["totals_us_per_tick"].items()) + \
             f"; each agent {r['agent_us_per_tick_each']:.0f}; deliveries per agent per tick {r['deliveries_per_agent_per_tick']:.2f}"
         c.print(t)

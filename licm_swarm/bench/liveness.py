@@ -18,6 +18,10 @@ import sys
 import threading
 import time
 import uuid
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
 
 HOST = "127.0.0.1"
 
@@ -50,7 +54,7 @@ class _Watch:
         self.up: dict[str, float] = {}
         self.down: dict[str, float] = {}
 
-    def on_token(self, sample) -> None:  # noqa: ANN001 - tiny: timestamp, store, notify
+    def on_token(self, sample: zenoh.Sample) -> None:  # tiny: timestamp, store, notify
         t = time.perf_counter()
         import zenoh
 

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 from licm_swarm.bench import emulator
-from licm_swarm.bench.floor import HOST, child_env
 from licm_swarm.bench.bare import DEPENDENCIES
+from licm_swarm.bench.floor import HOST, child_env
 from licm_swarm.bench.procs import Group, pid_alive, proc_status
 
 # the baselines: every dependency of the emulator, and Zenoh + numpy alone (design.md section 6's figure)
@@ -33,7 +33,7 @@ def measure(out: Path, n: int = 6, k_max: int = 400, rate: float = 50.0, topolog
             bare_args = ["--mode", "peer", "--connect", hub, "--listen", f"tcp/{HOST}:0"]
         bares = {name: g.python("licm_swarm.bench.bare", *bare_args, "--imports", imports, stdout=subprocess.PIPE,
                                 env=child_env(), text=True) for name, imports in BARES.items()}
-        bare_info["ready"] = all(b.stdout.readline().strip() == "ready" for b in bares.values())
+        bare_info["ready"] = all(b.stdout is not None and b.stdout.readline().strip() == "ready" for b in bares.values())
         pids = {"world": processes["world"], **{f"agent-{a}": p for a, p in processes["agents"].items()},
                 **{name: b.pid for name, b in bares.items()}}
         supervisor = processes.get("supervisor")

@@ -7,7 +7,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from typing import IO, Iterator, Sequence
+from typing import IO, Any, Iterable, Iterator, Sequence
 
 from licm_swarm.proc import pid_alive, stop_processes, wait_gone
 
@@ -31,10 +31,10 @@ class Group:
         self.pids.append(popen.pid)
         return popen
 
-    def python(self, module: str, *args: str, **kwargs) -> subprocess.Popen:  # noqa: ANN003
+    def python(self, module: str, *args: str, **kwargs: Any) -> subprocess.Popen:
         return self.start([PYTHON, "-m", module, *args], **kwargs)
 
-    def adopt(self, pids: Sequence[int]) -> None:
+    def adopt(self, pids: Iterable[int]) -> None:
         """Remember pids started by a child (e.g. the world and agents of ``licm-swarm up``)."""
         self.pids.extend(int(p) for p in pids)
 

@@ -5,7 +5,8 @@
 CPU seconds (user + system, all threads) are read from ``/proc/<pid>/stat`` once the ticks
 have started (``trajectory.csv`` has rows) and again each time new rows arrive, the last reading
 before the run ends counting (shutting down is not a per-tick cost); divided by the ticks in
-between they give milliseconds of CPU per tick for the world, each agent and the supervisor.  On two cores their sum bounds the lockstep rate: ticks/s <= 2000 / (sum ms/tick).
+between they give milliseconds of CPU per tick for the world, each agent and the supervisor.  On two cores
+their sum bounds the lockstep rate: ticks/s <= 2000 / (sum ms/tick).
 With ``--py-spy DIR`` (``pip install py-spy``), the world, agent 1 and the supervisor are also
 sampled (``py-spy record --nonblocking --format raw``) and the hottest functions printed.
 """

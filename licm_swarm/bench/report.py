@@ -12,7 +12,8 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
     "floor": ("Zenoh floor: 1 publisher, N answering processes, tick barrier", [
         ("N", "n", "d"), ("topology", "topology", "s"), ("callbacks", "callbacks", "s"), ("ticks/s", "ticks_per_s", ",.0f"),
         ("p50 ms", "p50_ms", ".3f"), ("p99 ms", "p99_ms", ".3f"), ("max ms", "max_ms", ".1f"), ("ticks", "ticks", "d"),
-        ("timeouts", "timeouts", "d"), ("pub CPU ms/tick", "publisher_cpu_ms_per_tick", ".3f"), ("answerer CPU ms/tick", "answerer_cpu_ms_per_tick", ".3f"),
+        ("timeouts", "timeouts", "d"), ("pub CPU ms/tick", "publisher_cpu_ms_per_tick", ".3f"),
+        ("answerer CPU ms/tick", "answerer_cpu_ms_per_tick", ".3f"),
     ]),
     "lockstep": ("Lockstep emulator (licm-swarm up)", [
         ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import importlib.metadata
 import json
 import os
@@ -119,7 +120,7 @@ class Runner:
         meter = cpu.Meter().start()
         try:
             row = fn()
-        except Exception as exc:  # noqa: BLE001 - one failed measurement must not lose the others
+        except Exception as exc:  # one failed measurement must not lose the others
             row = {**keys, "error": f"{type(exc).__name__}: {exc}"}
             self.echo(f"  {label}: ERROR {row['error']}")
             if os.environ.get("LICM_BENCH_DEBUG"):
@@ -151,7 +152,7 @@ class Runner:
 
         p = self.plan
         runs = [(t, "indirect") for t in p.floor_topologies] + [(t, "direct") for t in p.floor_direct_topologies]
-        return [self._row(lambda n=n, t=t, cb=cb: floor.measure(n, t, duration=p.floor_seconds, callbacks=cb),
+        return [self._row(functools.partial(floor.measure, n, t, duration=p.floor_seconds, callbacks=cb),
                           f"floor n={n} {t} callbacks={cb}", n=n, topology=t, callbacks=cb)
                 for t, cb in runs for n in p.floor_sizes]
 
@@ -211,7 +212,7 @@ class Runner:
     def engine(self) -> list[dict]:
         from licm_swarm.bench import engine_bench
 
-        return [self._row(lambda n=n, s=s: engine_bench.measure(n, s), f"engine n={n} steps={s}", n=n)
+        return [self._row(functools.partial(engine_bench.measure, n, s), f"engine n={n} steps={s}", n=n)
                 for n, s in self.plan.engine_steps.items()]
 
     def memory(self) -> list[dict]:

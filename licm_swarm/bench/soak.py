@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 from licm_swarm.bench.procs import Group
 
@@ -34,7 +35,7 @@ def rss_kb(pid: int) -> int | None:
 
 
 def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: float, max_growth: float,
-         echo=print, report: dict | None = None) -> int:  # noqa: ANN001
+         echo: Callable[[str], None] = print, report: dict | None = None) -> int:
     """Run it; print the figures; fill ``report`` (growth per role in per cent, completeness, loss)."""
     group = Group()
     args = [sys.executable, "-m", "licm_swarm.cli", "up", "--shape", "polygon", "--agents", str(agents), "--clock", clock,

@@ -31,6 +31,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import msgpack
 import numpy as np
@@ -92,7 +93,8 @@ def state_models(agent: int):
 
 ctl_models = st.builds(wire.CtlMsg, cmd=st.just("start"), reason=st.text(max_size=20))
 status_models = st.one_of(
-    st.builds(wire.StatusMsg, v=st.just(1), kind=st.sampled_from(["done", "error", "waiting", "running"]), reason=st.text(max_size=10), ticks=ticks),
+    st.builds(wire.StatusMsg, v=st.just(1), kind=st.sampled_from(["done", "error", "waiting", "running"]), reason=st.text(max_size=10),
+              ticks=ticks),
     st.fixed_dictionaries({"v": st.just(1), "kind": st.sampled_from(["agent_up", "agent_down"]),
                            "agent": st.one_of(st.integers(-2, 8), st.text(max_size=2)), "tick": ticks}),
     st.fixed_dictionaries({"v": st.just(1), "kind": st.sampled_from(["fault_start", "fault_end"]),
@@ -106,7 +108,7 @@ def telemetry_template() -> dict:
             "world_rejects": 0, "agent_rejects": 0}
 
 
-def as_dict(msg) -> dict:  # noqa: ANN001
+def as_dict(msg: Any) -> dict:
     return msg.model_dump(mode="python") if hasattr(msg, "model_dump") else dict(msg)
 
 
@@ -183,7 +185,8 @@ def shots(draw, clock: str) -> Shot:
     touched: frozenset[str] = frozenset()
     raw = None
     # (hypothesis favours the ends of a range: the oversized one is a value in the middle of it)
-    variant = "oversized" if draw(st.integers(0, 299)) == 137 else draw(st.sampled_from(["valid"] * 10 + ["near"] * 7 + ["mismatch", "garbage", "other_kind"]))
+    kinds = ["valid"] * 10 + ["near"] * 7 + ["mismatch", "garbage", "other_kind"]
+    variant = "oversized" if draw(st.integers(0, 299)) == 137 else draw(st.sampled_from(kinds))
     if variant == "near":
         data, touched = draw(mutated(data))
     elif variant == "mismatch" and "id" in data:
@@ -231,7 +234,7 @@ class RunView:
     done: bool = False
 
 
-def reason_of(fn) -> str | None:  # noqa: ANN001
+def reason_of(fn: Callable[..., Any]) -> str | None:
     try:
         fn()
     except wire.Reject as rej:
@@ -316,11 +319,13 @@ def fate(shot: Shot, payload: bytes, view: RunView) -> dict[str, str | None]:
         r = reason_of(lambda: wire.decode(payload, wire.CtlMsg))
         return {p: r for p in ["world", *live]}
     if shot.route == "up":
-        dec = (lambda: wire.decode_cmd(payload, shot.agent)) if shot.kind == "cmd" else (lambda: wire.decode(payload, wire.PoseMsg, shot.agent))
+        dec = ((lambda: wire.decode_cmd(payload, shot.agent)) if shot.kind == "cmd"
+               else (lambda: wire.decode(payload, wire.PoseMsg, shot.agent)))
         r = reason_of(dec)
         return {"world": r} if r else tick_fate(shot, dec().k, view)
     if shot.route == "down":
-        dec = (lambda: wire.decode_rx(payload, shot.agent)) if shot.kind == "rx" else (lambda: wire.decode(payload, wire.StateMsg, shot.agent))
+        dec = ((lambda: wire.decode_rx(payload, shot.agent)) if shot.kind == "rx"
+               else (lambda: wire.decode(payload, wire.StateMsg, shot.agent)))
         r = reason_of(dec)
         return {f"agent{shot.agent}": r} if r else tick_fate(shot, dec().k, view)
     if shot.route == "telemetry":
@@ -465,7 +470,8 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
                 for process, reason in fates.items():
                     if reason is not None:
                         expected[process][reason] += 1
-                key = shot.key_tail.replace("OTHER", "licm/not-this-run", 1) if shot.key_tail.startswith("OTHER") else f"{prefix}/{shot.key_tail}"
+                other = shot.key_tail.startswith("OTHER")
+                key = shot.key_tail.replace("OTHER", "licm/not-this-run", 1) if other else f"{prefix}/{shot.key_tail}"
                 with lock:
                     forged.add(hash(payload))
                 foreign.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)

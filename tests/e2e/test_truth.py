@@ -136,7 +136,8 @@ def scenario_with_faults(tmp_path: Path, faults: list[dict]) -> Path:
 def test_sim_and_supervise_refuse_faults_they_cannot_carry_out(tmp_path):
     channel = scenario_with_faults(tmp_path, [{"kind": "loss", "p": 0.2, "start": 10}, {"kind": "crash", "target": "2", "start": 100}])
     process = channel.parent.parent / "process.json"
-    process.write_text(json.dumps({**json.loads(channel.read_text()), "faults": [{"kind": "freeze", "target": "1", "start": 5, "duration_s": 1.0}]}))
+    freeze = {"kind": "freeze", "target": "1", "start": 5, "duration_s": 1.0}
+    process.write_text(json.dumps({**json.loads(channel.read_text()), "faults": [freeze]}))
     late = channel.parent.parent / "late.json"
     late.write_text(json.dumps({**json.loads(channel.read_text()), "faults": [{"kind": "delay", "ticks": 2, "start": 800}]}))
     (sim, _, sim_err), (sup, _, sup_err), (late_code, _, late_err) = run_all([

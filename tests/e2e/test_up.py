@@ -115,7 +115,8 @@ def test_ctrl_c_stops_everything_and_leaves_a_partial_run(start, tmp_path, sig):
 
 def test_polygon_24_completes(run_cli, tmp_path):
     out = tmp_path / "p24"
-    code, _, err = run_cli(["up", "--shape", "polygon", "--agents", "24", "--set", "stop.k_max=300", "--out", str(out), "--quiet", "--no-plots"])
+    code, _, err = run_cli(["up", "--shape", "polygon", "--agents", "24", "--set", "stop.k_max=300", "--out", str(out), "--quiet",
+                            "--no-plots"])
     assert code == (0 if json.loads((out / "metrics.json").read_text())["arrived"] else 1), err  # 1: completed, not arrived
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] and m["ticks"] > 0 and len(m["processes"]) == 25

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-import zenoh
 
 from licm_swarm import seal
 from licm_swarm.scenarios import resolve

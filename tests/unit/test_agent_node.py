@@ -14,9 +14,9 @@ import pytest
 
 from licm_swarm import engine, wire
 from licm_swarm.agent.node import AgentBrain
+from licm_swarm.scenarios import resolve
 from licm_swarm.world import physics
 from licm_swarm.world.core import WorldCore
-from licm_swarm.scenarios import resolve
 
 
 @pytest.fixture(scope="module")
@@ -482,7 +482,7 @@ def run_world_in_process(scenario, on_telemetry=None, tamper=None, use_step: boo
                 run.reason = core.end_reason
                 break
             rx: list[tuple[int, bytes]] = []
-            core.send_rx(opened, lambda i, payload: rx.append((i, payload)))
+            core.send_rx(opened, lambda i, payload, out=rx: out.append((i, payload)))  # bound now: out is this tick's
             telemetry(core.take_telemetry())
             run.reason = core.close_tick(commands(rx))
             if run.reason:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -47,7 +48,7 @@ def test_obstacle_scenario_is_seeded() -> None:
 
 
 @pytest.mark.timeout(120)
-def test_runner_writes_json_and_table(tmp_path) -> None:  # noqa: ANN001
+def test_runner_writes_json_and_table(tmp_path: Path) -> None:
     plan = runner.Plan(floor_sizes=(2,), floor_topologies=("peer",), floor_direct_topologies=(), floor_seconds=0.3,
                        engine_steps={6: 20})
     r = runner.Runner(plan, ("floor", "engine"), workdir=tmp_path / "work", echo=lambda s: None)

@@ -719,7 +719,9 @@ def _random_tick(rng: np.random.Generator, b: int, n_obs: int = 6):
 
 def _single(inp: ControlInputs, b: int) -> ControlInputs:
     """Agent b's own view: its rows only, in the same order, owner renumbered to 0."""
-    sel = lambda owner: np.flatnonzero(owner == b)  # noqa: E731
+    def sel(owner: np.ndarray) -> np.ndarray:
+        return np.flatnonzero(owner == b)
+
     n_, a_, o_, v_ = sel(inp.nbr_owner), sel(inp.agent_owner), sel(inp.obs_owner), sel(inp.vel_owner)
     return ControlInputs(
         q=inp.q[b : b + 1].copy(),
@@ -794,7 +796,9 @@ def test_batch_equals_single_with_agents_without_rows():
     # an agent with no neighbours, no agents and no obstacles sits next to busy ones
     rng = np.random.default_rng(42)
     inp = _random_tick(rng, 5)
-    keep = lambda owner: owner != 2  # noqa: E731
+    def keep(owner: np.ndarray) -> np.ndarray:
+        return owner != 2
+
     inp = ControlInputs(
         q=inp.q, is_leader=inp.is_leader, target=inp.target,
         vel_owner=inp.vel_owner[keep(inp.vel_owner)], vel=inp.vel[keep(inp.vel_owner)],

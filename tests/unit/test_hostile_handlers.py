@@ -67,7 +67,9 @@ def test_answers_are_checked_against_the_rounds():
     w = square_world()
     keys = w.keys
     w.inbox.open("cmd", 7, {1, 2, 3})  # agent 4 is dead: it got no rx(7)
-    offer = lambda a, k, **f: w.inbox.offer(_Sample(keys.cmd(a), cmd(a, k, **f)))  # noqa: E731
+    def offer(a: int, k: int, **f: object) -> None:
+        w.inbox.offer(_Sample(keys.cmd(a), cmd(a, k, **f)))
+
     offer(1, 7)
     offer(1, 7)  # a second answer
     offer(4, 7)  # not asked
@@ -105,7 +107,9 @@ def test_odd_liveliness_tokens_are_counted_and_change_no_membership():
 
 def test_the_world_ignores_a_sequence_that_goes_backwards_or_jumps_too_far():
     w = square_world()
-    b = lambda s, tick, seq: Broadcast(s, tick, seq, (0.0, 0.0))  # noqa: E731
+    def b(s: int, tick: int, seq: int) -> Broadcast:
+        return Broadcast(s, tick, seq, (0.0, 0.0))
+
     gaps, kept = w.core.sequence_gaps([b(0, 0, 1), b(1, 0, 1)])
     assert len(kept) == 2 and not gaps.any()
     gaps, kept = w.core.sequence_gaps([b(0, 1, 3), b(1, 1, 1)])  # 0: one lost; 1: replayed
@@ -123,7 +127,9 @@ def test_the_agent_counts_odd_tokens_and_ignores_ticks_past_the_run(tmp_path):
     node._on_agent_alive(_Sample(node.keys.alive_agent(3), b"", DELETE))
     assert node.brain.rejects == {"bad_key": len(ODD_IDS)} and node.brain.dead == {2}
     k_max = node.brain.k_max
-    rx = lambda k: wire.encode_raw({"v": 1, "kind": "rx", "id": 2, "k": k, "q": [0.0, 0.0]})  # noqa: E731
+    def rx(k: int) -> bytes:
+        return wire.encode_raw({"v": 1, "kind": "rx", "id": 2, "k": k, "q": [0.0, 0.0]})
+
     node.pub_cmd = node.pub_pose = type("Pub", (), {"put": lambda self, data: sent.append(data)})()
     sent: list[bytes] = []
     for k in (k_max, 1 << 40):

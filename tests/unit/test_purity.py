@@ -55,7 +55,7 @@ STDLIB_AND_NUMPY = {"__future__", "dataclasses", "numpy", "math", "typing", "col
 
 
 def test_control_imports_only_numpy_stdlib_and_the_shared_geometry():
-    found = imported_modules((ROOT / "agent" / "control.py").read_text())
+    found = _runtime_imports((ROOT / "agent" / "control.py").read_text())  # annotations may name the config
     assert {n.split(".")[0] for n in found if n != "licm_swarm.geometry"} <= STDLIB_AND_NUMPY, found
 
 

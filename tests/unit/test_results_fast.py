@@ -19,6 +19,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+
+from licm_swarm import engine, wire
+from licm_swarm.engine import TickRecord
+from licm_swarm.formation import Formation
+from licm_swarm.scenarios import resolve
 from licm_swarm.supervisor import figures, results
 from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
 from licm_swarm.supervisor.results import (
@@ -28,11 +33,6 @@ from licm_swarm.supervisor.results import (
     read_events,
 )
 from licm_swarm.world import physics
-
-from licm_swarm import engine, wire
-from licm_swarm.engine import TickRecord
-from licm_swarm.formation import Formation
-from licm_swarm.scenarios import resolve
 
 # -- the per-tick reference (the recording as it was before batching) ------------------------------
 
@@ -50,9 +50,9 @@ class ReferenceWriter:
         self.form = Formation.from_scenario(scenario)
         self._obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
         self._t0 = time.time()
-        self._csv_file = open(self.dir / "trajectory.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self._csv_file = open(self.dir / "trajectory.csv", "w", newline="", encoding="utf-8")  # closed by close()
         self._csv_file.write(",".join(CSV_COLUMNS) + "\n")
-        self._events = open(self.dir / "events.jsonl", "w", encoding="utf-8")  # noqa: SIM115
+        self._events = open(self.dir / "events.jsonl", "w", encoding="utf-8")  # closed by close()
         self._rows: list[TickRecord] = []
         self._contacts: set[tuple[str, int, int]] = set()
         self.collisions = 0
@@ -101,7 +101,8 @@ class ReferenceWriter:
                               figures.apf_active(self.scenario, self.form, rec.q, rec.alive)))
         if not np.array_equal(goal, self._goal):
             reason = "target within rho_m of a sensed obstacle or body" if not np.array_equal(goal, self.form.target) else "clear again"
-            self.event("goal_moved", rec.tick, goal=goal.tolist(), **{"from": self._goal.tolist()}, target=self.form.target.tolist(), reason=reason)
+            self.event("goal_moved", rec.tick, goal=goal.tolist(), **{"from": self._goal.tolist()}, target=self.form.target.tolist(),
+                       reason=reason)
             self._goal = goal
         if self.arrival_tick is None and distance <= self.scenario.stop.arrival_tolerance:
             self.arrival_tick = rec.tick
@@ -365,7 +366,8 @@ SCENES = {
 
 @pytest.mark.parametrize("scene", sorted(SCENES))
 @pytest.mark.parametrize("batch", [1, 7, 64])
-def test_batched_writer_writes_what_the_per_tick_writer_wrote(tmp_path: Path, scene: str, batch: int, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_batched_writer_writes_what_the_per_tick_writer_wrote(tmp_path: Path, scene: str, batch: int,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     sc = resolve(**SCENES[scene])
     recs = make_ticks(sc, 60 if sc.n > 64 else 240, seed=len(scene) + batch)
     monkeypatch.setattr(RunWriter, "BATCH_TICKS", batch)

@@ -90,7 +90,8 @@ ODD_SCALARS = st.one_of(
     st.sampled_from(["rx", "cmd", "state", "1"]),
     st.binary(max_size=4),
 )
-ODD = st.recursive(ODD_SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=3), inner, max_size=3)),
+ODD = st.recursive(ODD_SCALARS,
+                   lambda inner: st.one_of(st.lists(inner, max_size=6), st.dictionaries(st.text(max_size=3), inner, max_size=3)),
                    max_leaves=12)
 
 
