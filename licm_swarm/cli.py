@@ -558,11 +558,31 @@ def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory or a swee
         return
     if not (run_dir / "scenario.json").exists():
         fail(f"{run_dir}: not a run directory (no scenario.json)")
+    from licm_swarm.supervisor import repair as repairing
+
+    if repairing.needs_repair(run_dir):  # a supervisor that could not finish: the metrics first
+        _repair(run_dir)
     try:
         for path in plots.write_all(run_dir):
             typer.echo(str(path))
     except (OSError, ValueError, KeyError) as exc:
         fail(f"{run_dir}: cannot plot: {exc}")
+
+
+def _repair(run_dir: Path) -> None:
+    from licm_swarm.supervisor import repair as repairing
+
+    try:
+        m = repairing.repair(run_dir)
+    except repairing.RepairError as exc:
+        fail(str(exc))
+    typer.echo(f"{run_dir}: metrics.json recomputed from the streamed files: {m['ticks']} ticks, not complete (repaired)")
+
+
+@app.command()
+def repair(run_dir: Annotated[Path, typer.Argument(help="A run directory whose supervisor could not finish.")]) -> None:
+    """Recompute metrics.json and trajectory.npz of a partial run from its streamed CSV and events."""
+    _repair(run_dir)
 
 
 @app.command()
