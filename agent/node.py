@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import zenoh
 
-from licm_swarm import logs, wire
+from licm_swarm import logs, seal, wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
@@ -190,6 +190,7 @@ class AgentNode:
     """The process shell around :class:`AgentBrain`: Zenoh session, token, callbacks, shutdown."""
 
     def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False) -> None:
+        self.scenario = scenario
         self.brain = AgentBrain(scenario, agent_id)
         self.rejoin = rejoin
         self.keys = wire.Keys(run_id)
@@ -276,17 +277,28 @@ class AgentNode:
                 for a in range(1, self.brain.form.n + 1):
                     if a not in live:
                         self.brain.on_membership(a, False)
+            mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
+            subs.append(seal.declare(session, self.keys.prefix, mine))
             # declared last: whoever sees the token also sees the subscribers above
             settle_heap()
             token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
+            refused = False
             try:
-                while not self.stop.wait(0.2):
-                    pass
+                checked = False
+                while not self.stop.wait(0.05 if not checked else 0.2):
+                    if self.world_seen and not checked:  # the world runs this agent's scenario?
+                        checked = True
+                        problems = seal.check(session, self.keys.prefix, mine, ["world"])
+                        if problems:
+                            log.error("agent %d: refused: %s", self.brain.id, problems[0])
+                            refused = True
+                            self.stop.wait(seal.LINGER_S)  # the others see this agent before it goes: they can name it too
+                            break
             finally:
                 token.undeclare()
                 for s in subs:
                     s.undeclare()
-        return 0
+        return 2 if refused else 0
 
 
 def main(argv: list[str] | None = None) -> int:

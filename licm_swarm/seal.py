@@ -17,6 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 from licm_swarm.config import Scenario, scenario_to_dict
 
+# a role that refuses stays this long (token and seal up) before it exits, so that the roles it
+# refused can see it and say so too, instead of waiting for a peer that vanished
+LINGER_S = 2.0
+
 if TYPE_CHECKING:  # the sessions' types only: the seal itself is plain hashing
     import zenoh
 
@@ -76,21 +80,24 @@ def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Qu
 
 
 def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:
-    """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer."""
+    """Ask ``roles`` for their seals (one query for all): one line per role that runs another
+    scenario or did not answer within ``timeout``."""
     problems: dict[str, str] = {}
     seen: set[str] = set()
-    for role in roles:
-        for reply in session.get(key(prefix, role), timeout=timeout):
-            ok = getattr(reply, "ok", None)
-            if ok is None:
-                continue
-            seal = ScenarioSeal.parse(ok.payload.to_bytes())
-            if seal is None or seal.role != role:
-                continue
-            seen.add(role)
-            line = mine.mismatch(seal)
-            if line:
-                problems[role] = line
+    wanted = set(roles)
+    target = key(prefix, roles[0]) if len(roles) == 1 else key(prefix, "*")
+    for reply in session.get(target, timeout=timeout):
+        ok = getattr(reply, "ok", None)
+        if ok is None:
+            continue
+        seal = ScenarioSeal.parse(ok.payload.to_bytes())
+        # a reply must come from the key of the role it names (no one answers for another role)
+        if seal is None or seal.role not in wanted or str(ok.key_expr) != key(prefix, seal.role):
+            continue
+        seen.add(seal.role)
+        line = mine.mismatch(seal)
+        if line:
+            problems[seal.role] = line
     for role in roles:
         if role not in seen:
             problems.setdefault(role, f"{role} did not say which scenario it runs (no answer on {key(prefix, role)} within {timeout:g} s)")

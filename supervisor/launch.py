@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import wire
+from licm_swarm import seal, wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
@@ -55,6 +55,10 @@ class Interrupted(Exception):
 
 class NotConnected(Exception):
     """``supervise``: the network or the roles could not be reached; the run never started (exit 3)."""
+
+
+class ScenarioMismatch(Exception):
+    """``supervise``: a role runs another scenario; the run never started (exit 2)."""
 
 
 @dataclass
@@ -257,6 +261,11 @@ class Supervisor:
                 self._launch(child_ep)
                 writer.event("launch", 0, world_pid=self.children[0].pid, agent_pids=[c.pid for c in self.children[1:]], hub=self.hub)
             self._wait_for_tokens()
+            if attach:  # roles started elsewhere loaded their own scenario: the same as this one?
+                mine = seal.ScenarioSeal.of(self.scenario, "supervisor")
+                problems = seal.check(session, self.keys.prefix, mine, ["world", *(f"agent-{i}" for i in range(1, n + 1))])
+                if problems:
+                    raise ScenarioMismatch(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
             self._wait_for_observers(writer)
             if writer is None:
                 writer = self._open_writer()
@@ -270,6 +279,9 @@ class Supervisor:
         except NotConnected as exc:
             reason = "not connected"
             _err(f"licm-swarm: error: {exc}")
+        except ScenarioMismatch as exc:
+            reason = "refused"
+            _err(f"licm-swarm supervise: refused: {exc}")
         except RunAborted as exc:
             reason = f"aborted: {exc}"
             _err(f"licm-swarm: error: {exc}")
@@ -286,7 +298,7 @@ class Supervisor:
                 session.close()
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
-                return 130 if reason.startswith("interrupted") else 3
+                return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
             return self._finish(writer, links, reason, status)
         finally:
             for s, h in previous.items():

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from licm_swarm import logs, wire
+from licm_swarm import logs, seal, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
 from licm_swarm.world.core import KEEP_TICKS, WorldCore
@@ -173,6 +173,7 @@ class World:
         self.keys = wire.Keys(run_id)
         self.endpoints = endpoints
         self.startup_timeout = startup_timeout
+        self.refused = False  # a peer runs another scenario: exit 2
         n = scenario.n
         self.inbox = Inbox(self.keys, n)
         self.core = WorldCore(scenario, reject=self.inbox.reject, rejected=lambda: int(sum(self.inbox.rejects.values())),
@@ -268,9 +269,13 @@ class World:
             self.pub_rx = [declare(session.declare_publisher(self.keys.rx(i + 1))) for i in range(self.form.n)]
             self.pub_tel = declare(session.declare_publisher(self.keys.telemetry))
             self.pub_status = declare(session.declare_publisher(self.keys.status))
+            self.session = session
+            self.seal = seal.ScenarioSeal.of(self.scenario, "world")
+            declare(seal.declare(session, self.keys.prefix, self.seal))
             # declared last: whoever sees the token also sees the subscribers above
             declare(session.liveliness().declare_token(self.keys.alive_world))
-            return self._run_ticks()
+            code = self._run_ticks()
+            return 2 if self.refused else code
 
     def _status(self, kind: str, **fields: object) -> None:
         self.pub_status.put(wire.encode_status(kind, **fields))
@@ -278,7 +283,21 @@ class World:
     def _wait_for_start(self) -> bool:
         """Until the supervisor said start and every agent's token is up (bounded)."""
         deadline = time.monotonic() + self.startup_timeout
-        while not (self.started.is_set() and self.core.alive.all()):
+        checked: set[int] = set()
+        while not (self.started.is_set() and self.core.alive.all() and len(checked) == self.form.n):
+            new = [int(i) + 1 for i in np.flatnonzero(self.core.alive) if int(i) + 1 not in checked]
+            if new:
+                # every agent runs this world's scenario (roles started by hand load their own), checked as it comes up
+                checked.update(new)
+                problems = seal.check(self.session, self.keys.prefix, self.seal, [f"agent-{i}" for i in new])
+                if problems:
+                    more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                    self._status("error", reason=f"scenario mismatch: {problems[0]}{more}")
+                    log.error("refused: %s%s", problems[0], more)
+                    self.refused = True
+                    time.sleep(seal.LINGER_S)  # the others see this world before it goes: they can name it too
+                    return False
+                continue
             if self.stop_requested.is_set():
                 self._status("done", reason="interrupted", ticks=0)
                 return False

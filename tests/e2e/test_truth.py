@@ -265,3 +265,38 @@ def test_a_delay_beyond_stale_after_is_warned_about_and_the_run_is_not_arrived(r
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] and not m["arrived"] and m["reason"] == "k_max" and m["formation_error_max"] > 1.0
     assert "arrived=False" in stdout
+
+
+def test_roles_running_another_scenario_are_refused_with_one_line_naming_both(tmp_path):
+    # the world and the supervisor run the paper's triangle, agent 2 a triangle with another gain
+    port = free_port()
+    hub, run = f"tcp/127.0.0.1:{port}", "mismatch"
+    common = ["--shape", "triangle", "--run-id", run]
+    odd = ["--set", "gains.epsilon=0.3"]
+    roles = [subprocess.Popen([*CLI, *args], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                              text=True, start_new_session=True)
+             for args in [["world", *common, "--mode", "router", "--listen", hub]]
+             + [["agent", "--id", str(i), *common, *(odd if i == 2 else []), "--mode", "client", "--connect", hub] for i in (1, 2, 3)]]
+    try:
+        code, stdout, stderr = run_all([["supervise", *common, "--connect", hub, "--out", str(tmp_path / "run"), "--no-plots"]],
+                                       tmp_path, timeout=120)[0]
+        logs = [p.communicate(timeout=30)[1] for p in roles]
+    finally:
+        for p in roles:
+            kill_process_group(p)
+    world, *agents = logs
+    # whoever sees the mismatch first refuses (the world as agent 2 comes up, agent 2 as it sees the
+    # world, the supervisor when every token is up) and lingers so that the others can say so too;
+    # a role stopped by a refusal ends without checking. Every refusal names both scenarios' seals.
+    refusals = {name: [line for line in text.splitlines() if "refused" in line]
+                for name, text in (("world", world), ("agent 2", agents[1]), ("supervisor", stderr))}
+    assert sum(bool(lines) for lines in refusals.values()) >= 2, refusals
+    for name, lines in refusals.items():
+        assert len(lines) <= 1, lines
+        for line in lines:
+            assert "runs scenario 'triangle' (seal " in line and "but this " in line and "(seal " in line.split("but this ")[1], line
+    assert not refusals["world"] or roles[0].returncode == 2
+    assert not refusals["agent 2"] or roles[2].returncode == 2
+    assert code in (2, 3), stderr  # supervise: refused (2), or the roles were gone before it looked (3)
+    assert (code == 2) == bool(refusals["supervisor"])
+    assert not (tmp_path / "run").exists()  # the run never started
