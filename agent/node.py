@@ -260,7 +260,7 @@ class AgentNode:
         with session:
             self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
             self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
-            subs = [
+            subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = [
                 session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
                 session.declare_subscriber(self.keys.ctl, self._on_ctl),
                 session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),

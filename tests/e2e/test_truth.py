@@ -291,7 +291,7 @@ def test_roles_running_another_scenario_are_refused_with_one_line_naming_both(tm
     refusals = {name: [line for line in text.splitlines() if "refused" in line]
                 for name, text in (("world", world), ("agent 2", agents[1]), ("supervisor", stderr))}
     assert sum(bool(lines) for lines in refusals.values()) >= 2, refusals
-    for name, lines in refusals.items():
+    for lines in refusals.values():
         assert len(lines) <= 1, lines
         for line in lines:
             assert "runs scenario 'triangle' (seal " in line and "but this " in line and "(seal " in line.split("but this ")[1], line
