@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from licm_swarm import wire
+from licm_swarm.supervisor.spill import Spill
 
 # telemetry fields as (n, 2), (n,) or (n, n) grids: key, dtype, shape flag, from the wire's field table
 # (the order of the checks)
@@ -214,9 +215,8 @@ class LinkStats:
         self._uplink_late = np.zeros(n, dtype=np.int64)
         self._pending: list[tuple[int, dict[str, bytes]]] = []
         self._ticks: list[int] = []
-        self._log_in_range: list[np.ndarray] = []  # (B, N, N) chunks
-        self._log_delivered: list[np.ndarray] = []
-        self._log_age: list[np.ndarray] = []
+        # the per-tick (N, N) grids, on disk: in memory they grow with N^2 every tick
+        self._log = Spill(prefix="licm-links-")
 
     def add(self, tel: Telemetry) -> None:
         self._pending.append((tel.record.tick, tel.raw))
@@ -243,9 +243,7 @@ class LinkStats:
         for total, add in zip((self._sent, self._dropped, self._delivered, self._late, self._uplink_gaps, self._uplink_late), sums):
             total += add
         self._ticks += [p[0] for p in pending]
-        self._log_in_range.append(in_range)
-        self._log_delivered.append(delivered)
-        self._log_age.append(age)
+        self._log.append({"in_range": in_range, "delivered": delivered, "age": age})
 
     @property
     def sent(self) -> np.ndarray:
@@ -294,11 +292,11 @@ class LinkStats:
         self._fold()
         n = self.n
 
-        def stack(chunks: list[np.ndarray], dtype: type) -> np.ndarray:
-            return np.concatenate(chunks).astype(dtype, copy=False) if chunks else np.zeros((0, n, n), dtype=dtype)
+        def column(name: str, dtype: type) -> np.ndarray:
+            grid = self._log.column(name)
+            return grid.astype(dtype, copy=False) if grid is not None else np.zeros((0, n, n), dtype=dtype)
 
-        return {"in_range": stack(self._log_in_range, bool), "delivered": stack(self._log_delivered, np.uint8),
-                "age": stack(self._log_age, np.int32)}
+        return {"in_range": column("in_range", bool), "delivered": column("delivered", np.uint8), "age": column("age", np.int32)}
 
     @property
     def uplink_lost(self) -> np.ndarray:

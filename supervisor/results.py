@@ -38,6 +38,7 @@ from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import BatchContacts, batch_contacts
 from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
+from licm_swarm.supervisor.spill import Spill
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
 
@@ -279,7 +280,9 @@ class RunWriter:
         # the rows and events of those ticks, in the order the file had when every tick was written at once
         self._queued: list[tuple[int, str]] = []
         self._last_tick: int | None = None
-        self._chunks: list[TickBatch] = []  # written batches, for trajectory.npz and the metrics
+        # written ticks, for trajectory.npz and the metrics: on disk, so memory stays flat however long the run
+        self._spill = Spill()
+        self._last: TickBatch | None = None  # the last written batch (the metrics' final tick)
         self._contacts: set[tuple[str, int, int]] = set()  # k-d tree branch: contacts at the last tick
         self._obstacle_contacts = np.zeros((n, m), dtype=bool)  # brute-force branch: the same as masks
         self._agent_contacts = np.zeros(n * (n - 1) // 2, dtype=bool)
@@ -288,7 +291,6 @@ class RunWriter:
         self.min_obstacle = math.inf
         self.min_agent = math.inf
         self.arrival_tick: int | None = None
-        self._figures: list[TickFigures] = []  # per written batch, for the metrics and trajectory.npz
         self._goal = self.form.target.copy()  # the leader's goal in effect at the last written tick
         self.closed = False
 
@@ -365,8 +367,9 @@ class RunWriter:
         # commit: a few assignments and two writes, so an interrupt (Ctrl-C raises here) finds
         # either the batch pending or the batch written
         self._pending, self._queued = [], []
-        self._chunks.append(batch)
-        self._figures.append(figures)
+        self._spill.append({**{f"t.{f}": getattr(batch, f) for f in TickBatch.__dataclass_fields__},
+                            **{f"f.{f}": getattr(figures, f) for f in TickFigures.__dataclass_fields__}})
+        self._last = batch
         self._goal = goal
         self.srm_triggers += batch.triggered.sum(axis=0)
         self.collisions += len(contacts.new)
@@ -398,17 +401,22 @@ class RunWriter:
 
     # -- end of run ------------------------------------------------------------------------------
     def _written(self) -> TickBatch | None:
-        """Every written tick as one batch (None before the first)."""
-        if len(self._chunks) > 1:
-            self._chunks = [TickBatch(*(np.concatenate([getattr(c, f) for c in self._chunks]) for f in TickBatch.__dataclass_fields__))]
-        return self._chunks[0] if self._chunks else None
+        """Every written tick as one batch (None before the first), read back from the spill."""
+        if self._last is None:
+            return None
+        return TickBatch(*(self._spill.column(f"t.{f}") for f in TickBatch.__dataclass_fields__))
+
+    def _written_figures(self) -> TickFigures:
+        if self._last is None:
+            return TickFigures.empty(self.form.n)
+        return TickFigures(*(self._spill.column(f"f.{f}") for f in TickFigures.__dataclass_fields__))
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._pending:
             self.flush()
         t = self._written()
         n = self.form.n
-        fig = TickFigures.concat(self._figures, n)
+        fig = self._written_figures()
         return {
             "tick": t.tick if t else np.zeros(0, dtype=np.int64),
             "q": t.q if t else np.zeros((0, n, 2)),
@@ -431,8 +439,7 @@ class RunWriter:
         if self._pending:
             self.flush()
         t = self._written()
-        fig = TickFigures.concat(self._figures, self.form.n)
-        self._figures = [fig]
+        fig = self._written_figures()
         if t is not None:
             q, leader, alive = t.q[-1], int(t.leader[-1]), t.alive[-1]
             err = geometry.formation_errors(q, self.form.offsets, leader, alive)
@@ -488,7 +495,9 @@ class RunWriter:
         self._events.close()
         arrays: dict[str, Any] = self.arrays()
         np.savez_compressed(self.dir / "trajectory.npz", **arrays)
+        del arrays
         metrics = {**self.metrics(complete, reason), **(extra or {})}
+        self._spill.close()
         _write_json(self.dir / "metrics.json", metrics)
         return metrics
 
