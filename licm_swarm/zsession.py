@@ -13,9 +13,14 @@ import os
 import re
 import socket
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import zenoh
+
+if TYPE_CHECKING:
+    from licm_swarm.config import ZenohConfig
 
 ENV_MODE = "LICM_ZENOH_MODE"
 ENV_CONNECT = "LICM_ZENOH_CONNECT"
@@ -33,7 +38,7 @@ class Endpoints:
     connect_timeout_ms: int = 10_000  # how long to wait for a router/peer that is not up yet
     extra: tuple[tuple[str, str], ...] = field(default=())  # (json5 path, json5 value) pairs
 
-    def with_env(self, env: dict[str, str] | None = None) -> Endpoints:
+    def with_env(self, env: Mapping[str, str] | None = None) -> Endpoints:
         env = os.environ if env is None else env
         out = self
         if env.get(ENV_MODE):
@@ -55,7 +60,7 @@ class Endpoints:
 
 
 def role_endpoints(
-    zenoh_config,  # noqa: ANN001 - licm_swarm.config.ZenohConfig
+    zenoh_config: ZenohConfig,
     mode: str | None = None,
     connect: list[str] | None = None,
     listen: list[str] | None = None,
