@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, NoReturn, Optional
 
 import typer
 
@@ -36,7 +36,7 @@ PlotOpt = Annotated[bool, typer.Option("--plots/--no-plots", help="Write the fig
 ForceOpt = Annotated[bool, typer.Option("--force", help="--out may name an earlier run's directory: its files are deleted first.")]
 
 
-def fail(message: str, code: int = 2) -> None:
+def fail(message: str, code: int = 2) -> NoReturn:
     """Print one line to stderr and exit: the way every user error ends."""
     typer.echo(f"licm-swarm: error: {message}", err=True)
     raise typer.Exit(code)
@@ -140,7 +140,8 @@ def sim(
 
 
 ModeOpt = Annotated[Optional[str], typer.Option("--mode", help="Zenoh mode: peer, client or router (env LICM_ZENOH_MODE).")]
-ConnectOpt = Annotated[Optional[list[str]], typer.Option("--connect", help="Endpoint to connect to, e.g. tcp/10.0.0.1:7447 (env LICM_ZENOH_CONNECT, comma-separated).")]
+ConnectOpt = Annotated[Optional[list[str]], typer.Option(
+    "--connect", help="Endpoint to connect to, e.g. tcp/10.0.0.1:7447 (env LICM_ZENOH_CONNECT, comma-separated).")]
 ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (env LICM_ZENOH_LISTEN).")]
 RunIdOpt = Annotated[Optional[str], typer.Option("--run-id", help="Key prefix licm/<run-id>/.", envvar="LICM_RUN_ID")]
 WaitOpt = Annotated[float, typer.Option("--wait", help="Seconds to wait for the router / peers to come up.", envvar="LICM_WAIT")]
@@ -180,7 +181,9 @@ def _role_endpoints(scenario: Scenario, mode: str | None, connect: list[str] | N
 
 
 def _scenario_with_faults(
-    shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze, restart_after, failover  # noqa: ANN001
+    shape: str | None, agents: int | None, config: Path | None, set_: list[str] | None, clock: str | None, rate: float | None,
+    delay: str | None, jitter: int, loss: str | None, burst: str | None, partition: list[str] | None, kill: list[str] | None,
+    freeze: list[str] | None, restart_after: int | None, failover: bool,
 ) -> Scenario:
     from licm_swarm.supervisor.faults import cli_faults
 
@@ -230,25 +233,40 @@ def up(
     set_: SetOpt = None,
     out: OutOpt = None,
     plots: PlotOpt = True,
-    clock: Annotated[Optional[str], typer.Option("--clock", help="lockstep (reproducible barrier) or realtime (fixed rate).")] = None,
+    clock: Annotated[Optional[str], typer.Option(
+        "--clock", help="lockstep (reproducible barrier) or realtime (fixed rate).")] = None,
     rate: Annotated[Optional[float], typer.Option("--rate", help="Realtime tick rate in Hz.")] = None,
     delay: Annotated[Optional[str], typer.Option("--delay", help="Delay every link by D ticks: D, D@START or D@START:END.")] = None,
     jitter: Annotated[int, typer.Option("--jitter", help="Extra uniform delay 0..J ticks (with --delay).")] = 0,
     loss: Annotated[Optional[str], typer.Option("--loss", help="Bernoulli loss on every link: P, P@START or P@START:END.")] = None,
-    burst: Annotated[Optional[str], typer.Option("--burst", help="Bursty (Gilbert-Elliott) loss with mean rate P: P[@START[:END]].")] = None,
-    partition: Annotated[Optional[list[str]], typer.Option("--partition", help="Cut agents off from the rest: IDS@START:END, e.g. 1,2@100:200.")] = None,
-    kill: Annotated[Optional[list[str]], typer.Option("--kill", help="SIGKILL an agent process at a tick: ID@TICK or leader@TICK.")] = None,
-    freeze: Annotated[Optional[list[str]], typer.Option("--freeze", help="SIGSTOP an agent, SIGCONT later: ID@TICK:SECONDSs.")] = None,
-    restart_after: Annotated[Optional[int], typer.Option("--restart-after", help="Restart killed agents this many ticks later.")] = None,
+    burst: Annotated[Optional[str], typer.Option(
+        "--burst", help="Bursty (Gilbert-Elliott) loss with mean rate P: P[@START[:END]].")] = None,
+    partition: Annotated[Optional[list[str]], typer.Option(
+        "--partition", help="Cut agents off from the rest: IDS@START:END, e.g. 1,2@100:200.")] = None,
+    kill: Annotated[Optional[list[str]], typer.Option(
+        "--kill", help="SIGKILL an agent process at a tick: ID@TICK or leader@TICK.")] = None,
+    freeze: Annotated[Optional[list[str]], typer.Option(
+        "--freeze", help="SIGSTOP an agent, SIGCONT later: ID@TICK:SECONDSs.")] = None,
+    restart_after: Annotated[Optional[int], typer.Option(
+        "--restart-after", help="Restart killed agents this many ticks later.")] = None,
     failover: Annotated[bool, typer.Option("--failover/--no-failover", help="A live agent takes over when the leader dies.")] = True,
-    topology: Annotated[str, typer.Option("--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.", envvar="LICM_TOPOLOGY")] = "peer",
+    topology: Annotated[str, typer.Option(
+        "--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.",
+        envvar="LICM_TOPOLOGY")] = "peer",
     run_id: RunIdOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
-    listen: Annotated[Optional[list[str]], typer.Option("--listen", help="Also listen here for outside sessions, e.g. tcp/127.0.0.1:7447 (default: the scenario's zenoh.listen).")] = None,
-    connect: Annotated[Optional[list[str]], typer.Option("--connect", help="The hub also connects here, e.g. an outside router (default: the scenario's zenoh.connect).")] = None,
-    wait_for: Annotated[int, typer.Option("--wait-for", help="Hold the first tick until N outside sessions have declared a liveliness token under licm/<run-id>/observer/ (docs/protocol.md).")] = 0,
-    wait_for_timeout: Annotated[float, typer.Option("--wait-for-timeout", help="Seconds --wait-for waits (then the run is aborted).")] = 300.0,
+    listen: Annotated[Optional[list[str]], typer.Option(
+        "--listen", help="Also listen here for outside sessions, e.g. tcp/127.0.0.1:7447 (default: the scenario's zenoh.listen).")] = None,
+    connect: Annotated[Optional[list[str]], typer.Option(
+        "--connect", help="The hub also connects here, e.g. an outside router (default: the scenario's zenoh.connect).")] = None,
+    wait_for: Annotated[int, typer.Option(
+        "--wait-for",
+        help="Hold the first tick until N outside sessions have declared a liveliness token under licm/<run-id>/observer/ "
+             "(docs/protocol.md).",
+    )] = 0,
+    wait_for_timeout: Annotated[float, typer.Option(
+        "--wait-for-timeout", help="Seconds --wait-for waits (then the run is aborted).")] = 300.0,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
@@ -257,7 +275,8 @@ def up(
         fail(f"--topology {topology!r}: use peer or router")
     _check_run_id(run_id)
     _check_out(out, force)
-    scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze, restart_after, failover)
+    scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze,
+                                     restart_after, failover)
     from licm_swarm import feasibility
 
     for line in feasibility.warnings(scenario):
@@ -358,10 +377,9 @@ def world(
     wait: WaitOpt = 60.0,
 ) -> None:
     """The world role alone (e.g. in a container); with --mode router it is also the Zenoh router."""
+    from licm_swarm import zsession
     from licm_swarm.proc import become_supervised_child
     from licm_swarm.world.node import World
-
-    from licm_swarm import zsession
 
     become_supervised_child()
     _check_run_id(run_id)
@@ -369,6 +387,7 @@ def world(
     ep = _role_endpoints(scenario, mode, connect, listen, wait)
     timeout = max(wait, 60.0)
     zsession.announce("world", f"the supervisor's start and agents 1..{scenario.n} (up to {timeout:g} s), run {run_id!r}")
+    assert run_id is not None  # the option's default is "default"
     raise typer.Exit(World(scenario, run_id, ep, startup_timeout=timeout).run())
 
 
@@ -400,6 +419,7 @@ def agent(
         fail(f"--id {agent_id}: not an agent id in 1..{scenario.n}")
     ep = _role_endpoints(scenario, mode, connect, listen, wait)
     zsession.announce(f"agent {agent_id}", f"the world's ticks (they start when the supervisor starts the run), run {run_id!r}")
+    assert run_id is not None  # the option's default is "default"
     node = AgentNode(scenario, agent_id, run_id, ep, rejoin)
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         if _signal.getsignal(sig) is not _signal.SIG_IGN:
@@ -445,11 +465,15 @@ def sweep(
     agents: AgentsOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    grid: Annotated[Optional[list[str]], typer.Option("--grid", help="Sweep a scenario key: KEY=V1,V2,... (repeatable; values read like --set values).")] = None,
-    loss: Annotated[Optional[str], typer.Option("--loss", help="Comma-separated loss probabilities (sweeps channel.loss; --engine up).")] = None,
-    delay: Annotated[Optional[str], typer.Option("--delay", help="Comma-separated delays in ticks (sweeps channel.delay; --engine up).")] = None,
+    grid: Annotated[Optional[list[str]], typer.Option(
+        "--grid", help="Sweep a scenario key: KEY=V1,V2,... (repeatable; values read like --set values).")] = None,
+    loss: Annotated[Optional[str], typer.Option(
+        "--loss", help="Comma-separated loss probabilities (sweeps channel.loss; --engine up).")] = None,
+    delay: Annotated[Optional[str], typer.Option(
+        "--delay", help="Comma-separated delays in ticks (sweeps channel.delay; --engine up).")] = None,
     repeats: Annotated[int, typer.Option("--repeats", "-r", help="Runs per cell; run r has seed = base seed + r.")] = 1,
-    engine: Annotated[str, typer.Option("--engine", help="up: the emulator (processes over Zenoh); sim: the in-process engine (laws, gains).")] = "up",
+    engine: Annotated[str, typer.Option(
+        "--engine", help="up: the emulator (processes over Zenoh); sim: the in-process engine (laws, gains).")] = "up",
     jobs: Annotated[Optional[int], typer.Option("--jobs", "-j", help="Runs at once (default: the cores).")] = None,
     parallel: Annotated[Optional[int], typer.Option("--parallel", hidden=True, help="Old name of --jobs (0: the cores).")] = None,
     out: OutOpt = None,
@@ -477,9 +501,10 @@ def sweep(
     try:
         for text in grid or []:
             axes.append(sw.parse_grid_flag(text))
-        for flag, text, key, kind, upper in (("--loss", loss, "channel.loss", float, 1.0), ("--delay", delay, "channel.delay", int, float("inf"))):
-            if text is not None:
-                axes.append(sw.Axis(key, tuple(sw.parse_grid(flag, text, kind, upper=upper)), f"{flag} {text}"))
+        for flag, values, key, kind, upper in (("--loss", loss, "channel.loss", float, 1.0),
+                                               ("--delay", delay, "channel.delay", int, float("inf"))):
+            if values is not None:
+                axes.append(sw.Axis(key, tuple(sw.parse_grid(flag, values, kind, upper=upper)), f"{flag} {values}"))
     except ConfigError as exc:
         fail(str(exc))
     if engine == "sim":
@@ -495,13 +520,15 @@ def sweep(
         fail(str(exc))
     resume = out is not None and (out / sw.SWEEP_FILE).is_file() and not force
     if resume:
+        assert out is not None  # resume implies --out
         try:
             old = sw.load_study(out)
         except ConfigError as exc:
             fail(f"--out {out}: {exc}")
         mine = study.to_json()
         if any(old.get(k) != mine[k] for k in ("source", "overrides", "engine")):
-            fail(f"--out {out}: holds another sweep (other scenario, --set or --engine); use --force to replace it, or another directory")
+            fail(f"--out {out}: holds another sweep (other scenario, --set or --engine); "
+                 "use --force to replace it, or another directory")
     else:
         _check_out(out, force)
         if force and out is not None:
@@ -523,7 +550,8 @@ def _default_dir(name: str) -> Path:
 def compare(
     dirs: Annotated[list[Path], typer.Argument(help="Run directories and/or sweep directories.")],
     out: Annotated[Path, typer.Option("--out", help="Where compare.csv and the figures go (new, empty, or an earlier comparison).")],
-    label: Annotated[Optional[list[str]], typer.Option("--label", help="A name per directory, in order (default: the directory's name).")] = None,
+    label: Annotated[Optional[list[str]], typer.Option(
+        "--label", help="A name per directory, in order (default: the directory's name).")] = None,
 ) -> None:
     """Compare runs and sweeps side by side: a table (printed and compare.csv) and figures.
 
@@ -591,9 +619,11 @@ def compose(
     agents: AgentsOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    image: Annotated[str, typer.Option("--image", help="Image of every service (the world's service builds it).")] = "licm-swarm:latest",
+    image: Annotated[str, typer.Option(
+        "--image", help="Image of every service (the world's service builds it).")] = "licm-swarm:latest",
     port: Annotated[int, typer.Option("--port", min=1, max=65535, help="Port of the world's Zenoh router.")] = 7447,
-    run_id: Annotated[Optional[str], typer.Option("--run-id", help="Default LICM_RUN_ID in the file (default: the scenario's name).")] = None,
+    run_id: Annotated[Optional[str], typer.Option(
+        "--run-id", help="Default LICM_RUN_ID in the file (default: the scenario's name).")] = None,
 ) -> None:
     """Print a docker-compose file for the scenario: the world as router, one service per agent, a supervisor."""
     from licm_swarm.supervisor.compose import compose_yaml
