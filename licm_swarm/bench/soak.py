@@ -5,7 +5,7 @@
 
 The run is a generated polygon heading for a target 7,000 away, so it runs the whole length.
 Printed at the end: per role (supervisor, world, each agent) the RSS after warm-up (10 % of the
-run after its processes came up, at least 2 s) and at the end with the growth in per cent, the run's incidental loss and late
+run after its processes came up, at least 2 s), at 95 % of the run and its peak and at the end with the growth in per cent, the run's incidental loss and late
 commands, and whether the results files hold every tick.  Exit 0 when every role's RSS grew by at
 most ``--max-growth`` per cent (default 5), the files are complete and no broadcast was lost by
 accident; 1 otherwise.  A benchmark that prints figures, not a timed test.
@@ -79,12 +79,16 @@ def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: 
             continue
         first, span = series[0][0], series[-1][0] - series[0][0]
         warm = next(kb for t, kb in series if t >= first + max(2.0, 0.1 * span))
-        end = series[-1][1]
+        # the run's own memory at 95 % of it; the last samples may catch the supervisor writing
+        # trajectory.npz (its whole trajectory read back once), reported apart as the peak
+        end = next(kb for t, kb in series if t >= first + 0.95 * span)
+        peak = max(kb for _, kb in series)
         growth = 100.0 * (end - warm) / warm
         worst = max(worst, growth)
         if report is not None:
             report.setdefault("growth", {})[name] = growth
-        echo(f"  {name:<12} RSS after warm-up {warm / 1024:7.1f} MB, at the end {end / 1024:7.1f} MB ({growth:+.1f} %)")
+        echo(f"  {name:<12} RSS after warm-up {warm / 1024:7.1f} MB, at 95 % {end / 1024:7.1f} MB ({growth:+.1f} %), "
+             f"peak {peak / 1024:7.1f} MB")
     world = metrics.get("world", {}) or {}
     incidental = metrics.get("incidental_loss")
     echo(f"  incidental loss {incidental}, late commands {world.get('late_cmds')}, overruns {world.get('overruns')}, "

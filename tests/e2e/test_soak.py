@@ -14,9 +14,6 @@ def test_lockstep_soak_memory_is_flat_and_the_record_complete(tmp_path):
     assert report["complete"] and report["incidental_loss"] == 0
     growth = report["growth"]
     assert set(growth) == {"supervisor", "world", *(f"agent {i}" for i in range(1, 7))}
-    # the processes that run for ever must not grow; the supervisor keeps the trajectory it writes
-    # to trajectory.npz at the end (about 50 bytes per agent per tick), which it may
+    # no role grows while the run goes (the supervisor keeps the trajectory on disk until the end)
     for role, g in growth.items():
-        if role != "supervisor":
-            assert g <= 5.0, (role, g)
-    assert growth["supervisor"] <= 10.0
+        assert g <= 5.0, (role, g)
