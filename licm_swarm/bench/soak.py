@@ -5,7 +5,7 @@
 
 The run is a generated polygon heading for a target 7,000 away, so it runs the whole length.
 Printed at the end: per role (supervisor, world, each agent) the RSS after warm-up (10 % of the
-run after its processes came up, at least 2 s), at 95 % of the run and its peak and at the end with the growth in per cent, the run's incidental loss and late
+run after its first ticks reached the trajectory file, at least 2 s), at 95 % of the run and its peak and at the end with the growth in per cent, the run's incidental loss and late
 commands, and whether the results files hold every tick.  Exit 0 when every role's RSS grew by at
 most ``--max-growth`` per cent (default 5), the files are complete and no broadcast was lost by
 accident; 1 otherwise.  A benchmark that prints figures, not a timed test.
@@ -44,6 +44,7 @@ def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: 
     if agents >= 24:
         args += ["--topology", "router"]
     samples: dict[str, list[tuple[float, int]]] = {}
+    ticking: float | None = None
     t0 = time.monotonic()
     try:
         up = group.start(args, stdout=None, stderr=None)
@@ -58,6 +59,12 @@ def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: 
                 except (ValueError, KeyError):
                     pids = {}
             now = time.monotonic() - t0
+            if ticking is None and pids:
+                try:  # the ticks have begun once the trajectory has rows: start-up is over
+                    if (out / "trajectory.csv").stat().st_size > 4096:
+                        ticking = now
+                except OSError:
+                    pass
             for name, pid in pids.items():
                 kb = rss_kb(pid)
                 if kb is not None:
@@ -77,7 +84,8 @@ def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: 
     for name, series in samples.items():
         if len(series) < 3:
             continue
-        first, span = series[0][0], series[-1][0] - series[0][0]
+        first = ticking if ticking is not None else series[0][0]
+        span = series[-1][0] - first
         warm = next(kb for t, kb in series if t >= first + max(2.0, 0.1 * span))
         # the run's own memory at 95 % of it; the last samples may catch the supervisor writing
         # trajectory.npz (its whole trajectory read back once), reported apart as the peak
