@@ -33,7 +33,7 @@ from licm_swarm.geometry import formation_errors, norm2
 from licm_swarm.outcome import exit_code, summary_line
 from licm_swarm.proc import ENV_SUPERVISED, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
-from licm_swarm.supervisor.monitor import Intake, LinkStats, counts_by_reason
+from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 from licm_swarm.zsession import Endpoints, free_port, open_session
 
@@ -140,7 +140,7 @@ class Supervisor:
         self.agents: dict[int, Child] = {}
         self.watch = Watch()
         self.intake = Intake(self.keys, self.form.n, scenario.stop.k_max, scenario.faults)  # checks and counts what comes in
-        self.last_telemetry = None
+        self.last_telemetry: Telemetry | None = None
         self.first_tick_s: float | None = None
         self.hub = ""
         self.child_args: list[str] = []
@@ -235,7 +235,8 @@ class Supervisor:
         writer = None if attach else self._open_writer()
         links = LinkStats(n)
         session = None
-        reason, status = "interrupted", {}
+        reason = "interrupted"
+        status: dict[str, Any] = {}
         # Ctrl-C, kill, and a closed terminal all end the run the same way: children stopped, results written
         stopping_signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
         previous = {s: signal.getsignal(s) for s in stopping_signals}
@@ -364,7 +365,8 @@ class Supervisor:
                         writer.event(msg.kind, extra["tick"], **self.intake.fault_fields(msg))
                     elif msg.kind == "waiting" and isinstance(extra.get("rejoin"), int):
                         # lockstep: the world holds the clock at the restart tick until the agent is back
-                        self.faults.restart_now(extra["rejoin"], extra.get("tick") if isinstance(extra.get("tick"), int) else writer.last_tick or 0)
+                        held = extra.get("tick")
+                        self.faults.restart_now(extra["rejoin"], held if isinstance(held, int) else writer.last_tick or 0)
                 elif kind == "token":
                     event = json.loads(payload)
                     agent = self.intake.token(event["key"], event["up"])
@@ -388,7 +390,10 @@ class Supervisor:
         if kind == "agent_down" and killed is not None and isinstance(wall, (int, float)):
             fields["latency_ms"] = round((wall - killed) * 1000.0, 3)
             self.detections.append(fields)
-        tick = info.get("tick") if isinstance(info.get("tick"), int) else (self.writer.last_tick or 0)
+        tick = info.get("tick")
+        if not isinstance(tick, int):
+            assert self.writer is not None  # detections come in while the run is recorded
+            tick = self.writer.last_tick or 0
         self._log(kind, tick, **fields)
 
     def _finish(self, writer: RunWriter, links: LinkStats, reason: str, status: dict) -> int:
@@ -413,7 +418,9 @@ class Supervisor:
                 "agents": {str(a): counts_by_reason((status.get("agent_rejects") or {}).get(str(a)))
                            for a in range(1, n + 1)} if isinstance(status.get("agent_rejects"), dict) else {},
             },
-            "world": {k: v for k, v in status.items() if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc", "clipped")},
+            "world": {k: v for k, v in status.items()
+                      if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc",
+                               "clipped")},
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,
@@ -441,7 +448,8 @@ class Supervisor:
     def _check_children(self) -> None:
         for c in self.children:
             code = c.popen.poll()
-            if code is not None and not c.expected_exit and (c.name == "world" or self.agents.get(c.agent_id) is c):
+            watched = c.name == "world" or (c.agent_id is not None and self.agents.get(c.agent_id) is c)
+            if code is not None and not c.expected_exit and watched:
                 if c.agent_id is not None and code in (0, 143):
                     continue  # an agent stopped because the run is ending
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-1:] if c.log_path.exists() else []
@@ -506,7 +514,7 @@ class Progress:
         self.tty = enabled and (sys.stdout.isatty() if tty is None else tty)
         self.t0 = self.last = time.monotonic()
         self.last_tick = 0
-        self.unshown = None
+        self.unshown: tuple[Telemetry, Formation, LinkStats] | None = None
         self.live = None
         if self.tty:
             from rich.live import Live
@@ -531,7 +539,7 @@ class Progress:
             parts.pop()
         return "  ".join(parts)[: cls.WIDTH - 1]
 
-    def update(self, tel, form: Formation, links: LinkStats) -> None:  # noqa: ANN001
+    def update(self, tel: Telemetry, form: Formation, links: LinkStats) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
