@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from licm_swarm.config import ConfigError
-from licm_swarm.supervisor.sweep import (SWEEP_FILE, cell_rows, fmt_value, load_study, read_metrics,
-                                         scalar_metrics, write_csv)
+from licm_swarm.supervisor.sweep import SWEEP_FILE, cell_rows, fmt_value, load_study, read_metrics, scalar_metrics, write_csv
 
 OUT_FILES = ("compare.csv", "compare-errors.png", "compare-metrics.png")
 TABLE = [("runs", "runs"), ("arrived_fraction", "arrived"), ("transit_formation_error_max", "transit max"),
@@ -57,7 +56,7 @@ def _run_row(run_dir: Path) -> dict:
 
 
 def load_entries(dirs: list[Path], labels: list[str] | None = None) -> list[Entry]:
-    entries = []
+    entries: list[Entry] = []
     for i, d in enumerate(dirs):
         d = Path(d)
         name = labels[i] if labels else (d.name or str(d))

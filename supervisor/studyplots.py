@@ -94,7 +94,8 @@ def heatmaps(cells: list[dict], axes: list[dict], path: Path, title: str) -> Pat
         good = np.where(ok, grid, np.nan)  # only cells where every run arrived get a colour
         finite = good[np.isfinite(good)]
         norm = Normalize(vmin=float(finite.min()) if finite.size else 0.0,
-                         vmax=float(finite.max()) if finite.size and finite.max() > finite.min() else (float(finite.min()) + 1 if finite.size else 1.0))
+                         vmax=float(finite.max()) if finite.size and finite.max() > finite.min()
+                         else (float(finite.min()) + 1 if finite.size else 1.0))
         cmap = "viridis_r" if lower_better else "viridis"
         im = ax.imshow(good, cmap=cmap, norm=norm, origin="lower", aspect="auto")
         for (i, j), v in np.ndenumerate(grid):
@@ -103,7 +104,7 @@ def heatmaps(cells: list[dict], axes: list[dict], path: Path, title: str) -> Pat
             text = "-" if np.isnan(v) else f"{v:.3g}"
             if not ok[i, j] and np.isfinite(frac[i, j]):
                 n_runs = index.get((fmt_value(ya["values"][i]), fmt_value(xa["values"][j])), {}).get("runs") or 0
-                text += f"\n{round(frac[i, j] * n_runs)}/{n_runs} arrived"
+                text += f"\n{round(float(frac[i, j]) * n_runs)}/{n_runs} arrived"
             ax.text(j, i, text, ha="center", va="center", fontsize=8, color="black",
                     bbox={"facecolor": "white", "alpha": 0.6, "pad": 1.2, "edgecolor": "none"})
         ax.set_xticks(range(len(xa["values"])), [fmt_value(v) for v in xa["values"]])
@@ -142,19 +143,24 @@ def lines(cells: list[dict], axes: list[dict], path: Path, title: str) -> Path:
         for ci, combo in enumerate(combos):
             color = f"C{ci % 10}"
             label = ", ".join(f"{a['key']}={fmt_value(v)}" for a, v in zip(rest, combo)) or None
-            ys, lo, hi, ok = [], [], [], []
+            ys_l: list[float] = []
+            lo_l: list[float] = []
+            hi_l: list[float] = []
+            ok_l: list[bool] = []
             for xv in xs_vals:
                 c = next((c for c in cells if fmt_value(c[xa["key"]]) == fmt_value(xv)
                           and all(fmt_value(c[a["key"]]) == fmt_value(v) for a, v in zip(rest, combo))), None)
                 if key == "arrived_fraction":
                     y = _num(c.get("arrived_fraction")) if c else np.nan
-                    ys.append(y), lo.append(y), hi.append(y)
+                    ys_l.append(y)
+                    lo_l.append(y)
+                    hi_l.append(y)
                 else:
-                    ys.append(_num(c.get(f"{key}_mean")) if c else np.nan)
-                    lo.append(_num(c.get(f"{key}_ci95_low")) if c else np.nan)
-                    hi.append(_num(c.get(f"{key}_ci95_high")) if c else np.nan)
-                ok.append(bool(c) and _num(c.get("arrived_fraction")) == 1.0)
-            ys, lo, hi, ok = map(np.asarray, (ys, lo, hi, ok))
+                    ys_l.append(_num(c.get(f"{key}_mean")) if c else np.nan)
+                    lo_l.append(_num(c.get(f"{key}_ci95_low")) if c else np.nan)
+                    hi_l.append(_num(c.get(f"{key}_ci95_high")) if c else np.nan)
+                ok_l.append(_num(c.get("arrived_fraction")) == 1.0 if c else False)
+            ys, lo, hi, ok = map(np.asarray, (ys_l, lo_l, hi_l, ok_l))
             ax.plot(xpos, ys, "-", color=color, label=label, lw=1.4)
             band = np.isfinite(lo) & np.isfinite(hi)
             if band.any():
@@ -173,9 +179,10 @@ def lines(cells: list[dict], axes: list[dict], path: Path, title: str) -> Path:
         ax.set_visible(False)
     handles, labels = [], []
     for ax in axs[: len(panels)]:
-        for h, l in zip(*ax.get_legend_handles_labels()):
-            if l not in labels:
-                handles.append(h), labels.append(l)
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)), fontsize=8)
     fig.suptitle(title + "\nband: 95 % CI over the repeats; red x: " + NOT_ARRIVED, fontsize=10)

@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -72,7 +73,9 @@ def parse_grid(flag: str, text: str, kind: Callable[[str], float], upper: float 
 
 def split_values(text: str) -> list[str]:
     """Split ``V1,V2,...`` on the commas that are not inside brackets or quotes (``[1,2],[3,4]``)."""
-    parts, depth, quote, cur = [], 0, "", []
+    parts: list[str] = []
+    depth, quote = 0, ""
+    cur: list[str] = []
     for ch in text:
         if quote:
             quote = "" if ch == quote else quote
@@ -369,7 +372,8 @@ def run_sweep(study: Study, root: Path, jobs: int, progress: bool = True, plots:
                 run_dir = root / run.name
                 cmd = child_command(study, run, run_dir)
                 log = open(root / f".{run.name}.log", "wb")  # the child's own output, kept when it fails
-                running.append((run, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL), time.monotonic()))
+                child = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                running.append((run, child, time.monotonic()))
                 log.close()
             for item in list(running):
                 run, p, t0 = item
@@ -476,7 +480,7 @@ def numeric_metrics(rows: list[dict], exclude: set[str]) -> list[str]:
     return sorted(keys, key=lambda k: (order.get(k, len(order)), k))
 
 
-def mean_ci(values: list[float], level: float = 0.95) -> tuple[float | None, float | None, float | None]:
+def mean_ci(values: Sequence[float | None], level: float = 0.95) -> tuple[float | None, float | None, float | None]:
     """Mean and the Student-t confidence interval over the repeats (None where undefined: no value, or one)."""
     vals = [float(v) for v in values if v is not None and isinstance(v, (int, float)) and math.isfinite(float(v))]
     if not vals:

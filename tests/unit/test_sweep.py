@@ -13,8 +13,18 @@ from scipy import stats
 from licm_swarm.config import ConfigError
 from licm_swarm.scenarios import resolve
 from licm_swarm.supervisor import compare, studyplots
-from licm_swarm.supervisor.sweep import (Axis, make_cells, mean_ci, parse_grid, parse_grid_flag, plan, read_csv,
-                                         scalar_metrics, split_values, write_tables)
+from licm_swarm.supervisor.sweep import (
+    Axis,
+    make_cells,
+    mean_ci,
+    parse_grid,
+    parse_grid_flag,
+    plan,
+    read_csv,
+    scalar_metrics,
+    split_values,
+    write_tables,
+)
 
 
 @pytest.mark.parametrize(
@@ -128,7 +138,8 @@ def test_tables_and_figures_of_a_two_key_sweep(tmp_path):
     last = cells[-1]
     assert last["arrived_fraction"] == 0.5 and last["runs"] == 2 and last["arrival_tick_n"] == 1
     m, lo, hi = mean_ci([0.07, 0.08])
-    assert last["transit_formation_error_max_mean"] == pytest.approx(m) and last["transit_formation_error_max_ci95_low"] == pytest.approx(lo)
+    assert last["transit_formation_error_max_mean"] == pytest.approx(m)
+    assert last["transit_formation_error_max_ci95_low"] == pytest.approx(lo)
     paths = studyplots.sweep_figures(tmp_path)
     assert [p.name for p in paths] == ["sweep.png", "sweep-lines.png"]
     assert all(p.read_bytes()[:4] == b"\x89PNG" and p.stat().st_size > 20_000 for p in paths)
