@@ -404,12 +404,18 @@ class RunWriter:
         """Every written tick as one batch (None before the first), read back from the spill."""
         if self._last is None:
             return None
-        return TickBatch(*(self._spill.column(f"t.{f}") for f in TickBatch.__dataclass_fields__))
+        return TickBatch(*(self._column(f"t.{f}") for f in TickBatch.__dataclass_fields__))
 
     def _written_figures(self) -> TickFigures:
         if self._last is None:
             return TickFigures.empty(self.form.n)
-        return TickFigures(*(self._spill.column(f"f.{f}") for f in TickFigures.__dataclass_fields__))
+        return TickFigures(*(self._column(f"f.{f}") for f in TickFigures.__dataclass_fields__))
+
+    def _column(self, name: str) -> np.ndarray:
+        column = self._spill.column(name)
+        if column is None:  # every batch appends every column: only a writer with no batch has none
+            raise RuntimeError(f"run writer: column {name} was never written")
+        return column
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self._pending:

@@ -43,7 +43,7 @@ class Spill:
                 raise ValueError(f"spill: column {name} changed from {known} to {layout}")
             f = self._files.get(name)
             if f is None:
-                f = self._files[name] = open(self._dir / f"{len(self._files)}.bin", "ab")  # noqa: SIM115 - closed in close()
+                f = self._files[name] = open(self._dir / f"{len(self._files)}.bin", "ab")  # closed in close()
             f.write(arr.tobytes())
         self.rows += rows.pop()
 
@@ -67,5 +67,5 @@ class Spill:
     def __del__(self) -> None:  # a writer that was never closed (an error path) leaves nothing behind
         try:
             self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
+        except Exception:  # interpreter shutdown: nothing left to clean
             pass

@@ -39,9 +39,10 @@ def package_tree(where: Path) -> Path:
     return where
 
 
-def test_mypy_passes_on_the_whole_package():
+def test_mypy_passes_on_the_whole_package(tmp_path):
     tree = package_tree(ROOT / "build" / "mypy-tree")
-    proc = _run(["mypy", "--config-file", str(ROOT / "pyproject.toml"), "--cache-dir", str(ROOT / "build" / "mypy-cache"),
+    # a fresh cache each time: a cache kept across edits of the symlinked tree reported errors that were not there
+    proc = _run(["mypy", "--config-file", str(ROOT / "pyproject.toml"), "--cache-dir", str(tmp_path / "mypy-cache"),
                  "-p", "licm_swarm"], tree)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "Success" in proc.stdout and os.path.isdir(tree / "licm_swarm" / "world")

@@ -4,8 +4,9 @@
     python -m licm_swarm.bench.soak --minutes 20 --agents 24 --clock realtime --rate 20
 
 The run is a generated polygon heading for a target 7,000 away, so it runs the whole length.
-Printed at the end: per role (supervisor, world, each agent) the RSS after warm-up (10 % of the
-run after its first ticks reached the trajectory file, at least 2 s), at 95 % of the run and its peak and at the end with the growth in per cent, the run's incidental loss and late
+Printed at the end: per role (supervisor, world, each agent) the RSS after warm-up (10 % of
+the run after its first ticks reached the trajectory file, at least 2 s), at 95 % of the run and
+its peak and at the end with the growth in per cent, the run's incidental loss and late
 commands, and whether the results files hold every tick.  Exit 0 when every role's RSS grew by at
 most ``--max-growth`` per cent (default 5), the files are complete and no broadcast was lost by
 accident; 1 otherwise.  A benchmark that prints figures, not a timed test.

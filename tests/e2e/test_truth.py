@@ -290,7 +290,8 @@ def test_roles_running_another_scenario_are_refused_with_one_line_naming_both(tm
     # a role stopped by a refusal ends without checking. Every refusal names both scenarios' seals.
     refusals = {name: [line for line in text.splitlines() if "refused" in line]
                 for name, text in (("world", world), ("agent 2", agents[1]), ("supervisor", stderr))}
-    assert sum(bool(lines) for lines in refusals.values()) >= 2, refusals
+    # (under load the supervisor may see every token first, refuse, and stop the others unchecked)
+    assert any(refusals.values()), refusals
     for lines in refusals.values():
         assert len(lines) <= 1, lines
         for line in lines:
