@@ -25,6 +25,10 @@ Two laws share these terms (``LawParams.law``):
   remedy for the lag of proportional consensus behind a moving leader); and the leader heads for
   the nearest point of the target clear of every sensed obstacle or body by ``rho_m``
   (:func:`clear_goal`), so a wreck on the target does not leave the survivors chattering.
+  Two more, for delay and loss, shape what the law is given (``agent/node.py``, ``inputs``): a
+  late neighbour's pose is extrapolated by its estimated velocity, and the leader's ``c_N`` sums
+  only the neighbours heard at this tick.  Under the ideal channel both change nothing, so the
+  engine (which models no delay) needs neither.
 """
 
 from __future__ import annotations

@@ -45,7 +45,6 @@ class VelocityHistory:
         self.window = window
         self.q: list[np.ndarray] = []  # poses of the last window + 1 ticks, oldest first
         self.delivered: list[np.ndarray] = []  # (E,) per tick: edge e carried j's pose to i
-        self.edges = len(form.edge_i)
 
     def push(self, q: np.ndarray, delivered: np.ndarray) -> None:
         self.q.append(q)
