@@ -65,7 +65,8 @@ def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | 
         except subprocess.TimeoutExpired as exc:
             raise RunFailed(f"up n={n} {clock}: no end within {timeout:.0f} s (log {log})") from exc
     metrics = read_json(out / "metrics.json") or {}
-    if sup.returncode != 0 or not metrics.get("complete"):
+    # the benchmark's runs end at k_max by design: exit 1 (completed, not arrived) is a finished run
+    if sup.returncode not in (0, 1) or not metrics.get("complete"):
         tail = log.read_text(errors="replace").strip().splitlines()[-3:]
         raise RunFailed(f"up n={n} {clock} {topology}: exit {sup.returncode}, complete={metrics.get('complete')}: {' | '.join(tail)}")
     metrics["_pids"] = list(g.pids)
