@@ -162,25 +162,23 @@ class AgentBrain:
     def inputs(self) -> AgentInputs:
         """What this agent knows now; rows ordered by sender id, as the batch path orders them."""
         oldest = self.tick - self.stale_after
-        fresh = {j: v[2] for j, v in self.table.items() if v[0] >= oldest}
-        others = [fresh[j] for j in sorted(fresh)]
+        fresh = {j: v for j, v in self.table.items() if v[0] >= oldest}  # sender -> (tick, seq, q)
+        others = [fresh[j][2] for j in sorted(fresh)]
         leads = self.leader() == self.i
         # licm: the leader waits only for the neighbours it hears now (an old pose looks like lag)
         current = leads and self.params.law == "licm"
-        if not self.window:
-            nbr = [fresh[j] + self.offset_diff[j] for j in self.neighbours
-                   if j in fresh and not (current and self.table[j][0] < self.tick)]
-            return AgentInputs(self.q, leads, self.target, nbr, self.obs, others, [])
         nbr, velocities = [], []
         for j in self.neighbours:
-            if j not in fresh or (current and self.table[j][0] < self.tick):
+            if j not in fresh:
                 continue
-            x, y = fresh[j]
+            k, _, (x, y) = fresh[j]
+            if current and k < self.tick:
+                continue
             v = velocity_estimate(self.history[j], self.window, self.dt) if j in self.history else None
-            if v is not None:
+            if v is not None:  # only with a velocity window (the licm law's feed-forward)
                 velocities.append(v)
-                age = self.tick - self.table[j][0]
-                if age > 0:  # a late or lost broadcast: where the neighbour is now, at its estimated velocity
+                if k < self.tick:  # a late or lost broadcast: where the neighbour is now, at its estimated velocity
+                    age = self.tick - k
                     x, y = x + (age * self.dt) * v[0], y + (age * self.dt) * v[1]
             nbr.append((x, y) + self.offset_diff[j])
         return AgentInputs(self.q, leads, self.target, nbr, self.obs, others, velocities)
@@ -255,7 +253,7 @@ class AgentNode:
         try:
             session = open_session(self.endpoints)
         except zenoh.ZError as exc:
-            log.error("agent %d: cannot open Zenoh session: %s", self.brain.id, exc)
+            log.error("cannot open Zenoh session: %s", exc)
             return 3
         with session:
             self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
@@ -290,7 +288,7 @@ class AgentNode:
                         checked = True
                         problems = seal.check(session, self.keys.prefix, mine, ["world"])
                         if problems:
-                            log.error("agent %d: refused: %s", self.brain.id, problems[0])
+                            log.error("refused: %s", problems[0])
                             refused = True
                             self.stop.wait(seal.LINGER_S)  # the others see this agent before it goes: they can name it too
                             break

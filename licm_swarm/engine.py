@@ -41,7 +41,7 @@ class VelocityHistory:
     law's velocity estimates: the engine's copy of an agent's per-sender broadcast history
     (:func:`licm_swarm.agent.control.velocity_estimate`), one row per directed edge."""
 
-    def __init__(self, form: Formation, window: int) -> None:
+    def __init__(self, window: int) -> None:
         self.window = window
         self.q: list[np.ndarray] = []  # poses of the last window + 1 ticks, oldest first
         self.delivered: list[np.ndarray] = []  # (E,) per tick: edge e carried j's pose to i
@@ -166,7 +166,7 @@ class Engine:
         self.alive = np.ones(self.form.n, dtype=bool)
         self.srm = SrmState.initial(self.form.n)
         self.tick = 0
-        self.history = VelocityHistory(self.form, self.params.velocity_window) if self.params.feedforward else None
+        self.history = VelocityHistory(self.params.velocity_window) if self.params.feedforward else None
 
     def step(self) -> TickRecord:
         lim = self.scenario.limits

@@ -39,12 +39,6 @@ class TickFigures:
     def empty(cls, n: int) -> TickFigures:
         return cls(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros((0, n), dtype=bool))
 
-    @classmethod
-    def concat(cls, parts: list[TickFigures], n: int) -> TickFigures:
-        if not parts:
-            return cls.empty(n)
-        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
-
 
 def apf_active(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray) -> np.ndarray:
     """(N,) whether the repulsion acts on each live agent at one tick (see the module docstring)."""

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from licm_swarm.config import load_json
+from licm_swarm.config import ConfigError, load_json
 from licm_swarm.engine import TickRecord
-from licm_swarm.supervisor.results import RunWriter, Trajectory, _write_json, load_trajectory, read_events
+from licm_swarm.supervisor.results import RunWriter, _write_json, load_trajectory, read_events
 
 
 class RepairError(ValueError):
@@ -42,22 +42,22 @@ def needs_repair(run_dir: Path) -> bool:
 
 
 def _csv_ticks(run_dir: Path) -> int | None:
-    """The last complete tick in trajectory.csv (None without rows)."""
+    """The last complete tick in trajectory.csv (None without one), from the file's last line: a
+    tick is complete once the row of the last agent is there."""
     try:
-        traj = load_trajectory_csv(run_dir)
-    except (OSError, ValueError, KeyError):
+        n = load_json(run_dir / "scenario.json").n
+        with open(run_dir / "trajectory.csv", "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(f.tell() - 4096, 0))
+            lines = f.read().decode("utf-8", errors="replace").splitlines()
+    except (OSError, ConfigError):
         return None
-    return int(traj.tick[-1]) if len(traj.tick) else None
-
-
-def load_trajectory_csv(run_dir: Path) -> Trajectory:
-    """The streamed trajectory, whatever trajectory.npz says (it may be missing or older)."""
-    npz = run_dir / "trajectory.npz"
-    if not npz.exists():
-        return load_trajectory(run_dir)
-    with tempfile.TemporaryDirectory() as tmp:
-        shutil.copy(run_dir / "trajectory.csv", Path(tmp) / "trajectory.csv")
-        return load_trajectory(Path(tmp))
+    for line in reversed(lines):  # a torn last line (or the chunk's cut first one) has too few fields
+        fields = line.split(",")
+        if len(fields) == 10 and fields[0].isdigit() and fields[1].isdigit():
+            tick, agent = int(fields[0]), int(fields[1])
+            return tick if agent == n else (tick - 1 if tick > 0 else None)
+    return None
 
 
 def repair(run_dir: Path) -> dict[str, Any]:
@@ -67,7 +67,7 @@ def repair(run_dir: Path) -> dict[str, Any]:
         raise RepairError(f"{run_dir}: not a run directory (needs scenario.json and trajectory.csv)")
     scenario = load_json(run_dir / "scenario.json")
     try:
-        traj = load_trajectory_csv(run_dir)
+        traj = load_trajectory(run_dir, streamed=True)
     except (OSError, ValueError, KeyError) as exc:
         raise RepairError(f"{run_dir}: cannot read trajectory.csv: {exc}") from None
     if len(traj.tick) == 0:

@@ -282,7 +282,6 @@ class RunWriter:
         self._last_tick: int | None = None
         # written ticks, for trajectory.npz and the metrics: on disk, so memory stays flat however long the run
         self._spill = Spill()
-        self._last: TickBatch | None = None  # the last written batch (the metrics' final tick)
         self._contacts: set[tuple[str, int, int]] = set()  # k-d tree branch: contacts at the last tick
         self._obstacle_contacts = np.zeros((n, m), dtype=bool)  # brute-force branch: the same as masks
         self._agent_contacts = np.zeros(n * (n - 1) // 2, dtype=bool)
@@ -347,14 +346,12 @@ class RunWriter:
             fields = {"agent": i + 1, "with_": kind, "distance": dist, **other}
             events.append((r, 1, self._event_line("collision", ticks[r], walls[r], fields)))
         figures = tick_figures(self.scenario, self.form, batch.q, batch.alive, batch.leader)
-        goal = self._goal
-        for r in range(len(ticks)):
-            if not np.array_equal(figures.goal[r], goal):
-                events.append((r, 2, self._event_line("goal_moved", ticks[r], walls[r], {
-                    "goal": figures.goal[r].tolist(), "from": goal.tolist(), "target": self.form.target.tolist(),
-                    "reason": "clear again" if np.array_equal(figures.goal[r], self.form.target)
-                    else "target within rho_m of a sensed obstacle or body"})))
-                goal = figures.goal[r]
+        before = np.vstack([self._goal[None, :], figures.goal[:-1]])  # each row's previous goal
+        for r in np.flatnonzero((figures.goal != before).any(axis=1)).tolist():
+            events.append((r, 2, self._event_line("goal_moved", ticks[r], walls[r], {
+                "goal": figures.goal[r].tolist(), "from": before[r].tolist(), "target": self.form.target.tolist(),
+                "reason": "clear again" if np.array_equal(figures.goal[r], self.form.target)
+                else "target within rho_m of a sensed obstacle or body"})))
         arrival = None
         if self.arrival_tick is None:
             there = figures.leader_distance <= self.scenario.stop.arrival_tolerance
@@ -369,8 +366,7 @@ class RunWriter:
         self._pending, self._queued = [], []
         self._spill.append({**{f"t.{f}": getattr(batch, f) for f in TickBatch.__dataclass_fields__},
                             **{f"f.{f}": getattr(figures, f) for f in TickFigures.__dataclass_fields__}})
-        self._last = batch
-        self._goal = goal
+        self._goal = figures.goal[-1]
         self.srm_triggers += batch.triggered.sum(axis=0)
         self.collisions += len(contacts.new)
         self.min_obstacle = min(self.min_obstacle, contacts.min_obstacle)
@@ -400,16 +396,14 @@ class RunWriter:
         return BatchContacts(min_obs, min_agent, new, self._obstacle_contacts, self._agent_contacts)
 
     # -- end of run ------------------------------------------------------------------------------
-    def _written(self) -> TickBatch | None:
-        """Every written tick as one batch (None before the first), read back from the spill."""
-        if self._last is None:
-            return None
-        return TickBatch(*(self._column(f"t.{f}") for f in TickBatch.__dataclass_fields__))
-
-    def _written_figures(self) -> TickFigures:
-        if self._last is None:
-            return TickFigures.empty(self.form.n)
-        return TickFigures(*(self._column(f"f.{f}") for f in TickFigures.__dataclass_fields__))
+    def _written(self) -> tuple[TickBatch | None, TickFigures]:
+        """Every written tick as one batch (None before the first) and its figures, read back from the spill."""
+        if self._pending:
+            self.flush()
+        if not self._spill.rows:
+            return None, TickFigures.empty(self.form.n)
+        return (TickBatch(*(self._column(f"t.{f}") for f in TickBatch.__dataclass_fields__)),
+                TickFigures(*(self._column(f"f.{f}") for f in TickFigures.__dataclass_fields__)))
 
     def _column(self, name: str) -> np.ndarray:
         column = self._spill.column(name)
@@ -417,12 +411,10 @@ class RunWriter:
             raise RuntimeError(f"run writer: column {name} was never written")
         return column
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        if self._pending:
-            self.flush()
-        t = self._written()
+    def arrays(self, written: tuple[TickBatch | None, TickFigures] | None = None) -> dict[str, np.ndarray]:
+        """The arrays of trajectory.npz (``written``: what :meth:`_written` returned, if at hand)."""
+        t, fig = self._written() if written is None else written
         n = self.form.n
-        fig = self._written_figures()
         return {
             "tick": t.tick if t else np.zeros(0, dtype=np.int64),
             "q": t.q if t else np.zeros((0, n, 2)),
@@ -440,12 +432,9 @@ class RunWriter:
             "apf_active": fig.apf_active,
         }
 
-    def metrics(self, complete: bool, reason: str) -> dict[str, Any]:
+    def metrics(self, complete: bool, reason: str, written: tuple[TickBatch | None, TickFigures] | None = None) -> dict[str, Any]:
         lim = self.scenario.limits
-        if self._pending:
-            self.flush()
-        t = self._written()
-        fig = self._written_figures()
+        t, fig = self._written() if written is None else written
         if t is not None:
             q, leader, alive = t.q[-1], int(t.leader[-1]), t.alive[-1]
             err = geometry.formation_errors(q, self.form.offsets, leader, alive)
@@ -499,10 +488,12 @@ class RunWriter:
         self.flush()
         self._csv_file.close()
         self._events.close()
-        arrays: dict[str, Any] = self.arrays()
+        written = self._written()  # the spill read back once, for both
+        arrays: dict[str, Any] = self.arrays(written)
         np.savez_compressed(self.dir / "trajectory.npz", **arrays)
         del arrays
-        metrics = {**self.metrics(complete, reason), **(extra or {})}
+        metrics = {**self.metrics(complete, reason, written), **(extra or {})}
+        del written
         self._spill.close()
         _write_json(self.dir / "metrics.json", metrics)
         return metrics
@@ -521,11 +512,12 @@ class Trajectory:
     leader: np.ndarray
 
 
-def load_trajectory(run_dir: Path) -> Trajectory:
-    """Read ``trajectory.npz``, or rebuild it from the streamed CSV of a partial run."""
+def load_trajectory(run_dir: Path, streamed: bool = False) -> Trajectory:
+    """Read ``trajectory.npz``, or rebuild it from the streamed CSV of a partial run (always from
+    the CSV with ``streamed``: what the run wrote as it went, whatever the npz says)."""
     run_dir = Path(run_dir)
     npz = run_dir / "trajectory.npz"
-    if npz.exists():
+    if npz.exists() and not streamed:
         with np.load(npz) as z:
             return Trajectory(z["tick"], z["q"], z["u"], z["heading"], z["alive"], z["srm_active"], z["leader"])
     table = np.genfromtxt(run_dir / "trajectory.csv", delimiter=",", names=True, invalid_raise=False)
