@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -80,25 +81,30 @@ def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Qu
 
 
 def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:
-    """Ask ``roles`` for their seals (one query for all): one line per role that runs another
-    scenario or did not answer within ``timeout``."""
+    """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer
+    within ``timeout``.  A role whose token is up may not have its queryable known to the network
+    yet (the declarations travel on their own): roles that did not answer are asked again until
+    the timeout."""
     problems: dict[str, str] = {}
-    seen: set[str] = set()
-    wanted = set(roles)
-    target = key(prefix, roles[0]) if len(roles) == 1 else key(prefix, "*")
-    for reply in session.get(target, timeout=timeout):
-        ok = getattr(reply, "ok", None)
-        if ok is None:
-            continue
-        seal = ScenarioSeal.parse(ok.payload.to_bytes())
-        # a reply must come from the key of the role it names (no one answers for another role)
-        if seal is None or seal.role not in wanted or str(ok.key_expr) != key(prefix, seal.role):
-            continue
-        seen.add(seal.role)
-        line = mine.mismatch(seal)
-        if line:
-            problems[seal.role] = line
-    for role in roles:
-        if role not in seen:
-            problems.setdefault(role, f"{role} did not say which scenario it runs (no answer on {key(prefix, role)} within {timeout:g} s)")
+    pending = set(roles)
+    deadline = time.monotonic() + timeout
+    while pending:
+        target = key(prefix, next(iter(pending))) if len(pending) == 1 else key(prefix, "*")
+        for reply in session.get(target, timeout=max(0.05, deadline - time.monotonic())):
+            ok = getattr(reply, "ok", None)
+            if ok is None:
+                continue
+            seal = ScenarioSeal.parse(ok.payload.to_bytes())
+            # a reply must come from the key of the role it names (no one answers for another role)
+            if seal is None or seal.role not in pending or str(ok.key_expr) != key(prefix, seal.role):
+                continue
+            pending.discard(seal.role)
+            line = mine.mismatch(seal)
+            if line:
+                problems[seal.role] = line
+        if not pending or time.monotonic() >= deadline:
+            break
+        time.sleep(0.05)
+    for role in pending:
+        problems[role] = f"{role} did not say which scenario it runs (no answer on {key(prefix, role)} within {timeout:g} s)"
     return [problems[r] for r in roles if r in problems]
