@@ -255,6 +255,12 @@ class AgentNode:
         except zenoh.ZError as exc:
             log.error("cannot open Zenoh session: %s", exc)
             return 3
+        if self.rejoin:
+            # a restarted agent learns who is still there: everyone is dead until their token is
+            # seen (the subscriber's history below). Only ever taking agents off the dead list: a
+            # token this new session has not heard of yet must not leave a live leader for dead.
+            for a in range(1, self.brain.form.n + 1):
+                self.brain.on_membership(a, False)
         with session:
             self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
             self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
@@ -262,19 +268,14 @@ class AgentNode:
                 session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
                 session.declare_subscriber(self.keys.ctl, self._on_ctl),
                 session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),
-                session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_agent_alive),
+                session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_agent_alive, history=self.rejoin),
             ]
             if self.rejoin:
-                # a restarted agent learns who is still there: everyone without a token is dead
-                live = set()
                 for reply in session.liveliness().get(self.keys.alive_agents, timeout=2.0):
-                    if reply.ok is not None:
-                        a = self.keys.parse_alive_agent(str(reply.ok.key_expr))
-                        if a is not None:
-                            live.add(a)
-                for a in range(1, self.brain.form.n + 1):
-                    if a not in live:
-                        self.brain.on_membership(a, False)
+                    a = self.keys.parse_alive_agent(str(reply.ok.key_expr), self.brain.form.n) if reply.ok is not None else None
+                    if a is not None:
+                        with self.lock:
+                            self.brain.on_membership(a, True)
             mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
             subs.append(seal.declare(session, self.keys.prefix, mine))
             # declared last: whoever sees the token also sees the subscribers above
