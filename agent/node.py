@@ -272,10 +272,10 @@ class AgentNode:
             ]
             if self.rejoin:
                 for reply in session.liveliness().get(self.keys.alive_agents, timeout=2.0):
-                    a = self.keys.parse_alive_agent(str(reply.ok.key_expr), self.brain.form.n) if reply.ok is not None else None
-                    if a is not None:
+                    seen = self.keys.parse_alive_agent(str(reply.ok.key_expr), self.brain.form.n) if reply.ok is not None else None
+                    if seen is not None:
                         with self.lock:
-                            self.brain.on_membership(a, True)
+                            self.brain.on_membership(seen, True)
             mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
             subs.append(seal.declare(session, self.keys.prefix, mine))
             # declared last: whoever sees the token also sees the subscribers above
