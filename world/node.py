@@ -290,7 +290,12 @@ class World:
                 # every agent runs this world's scenario (roles started by hand load their own), checked as it comes up
                 checked.update(new)
                 problems = seal.check(self.session, self.keys.prefix, self.seal, [f"agent-{i}" for i in new])
-                if problems:
+                # an agent that went away meanwhile (stopped by another role's refusal) cannot be blamed
+                # for not answering: it is waited for again if it comes back
+                gone = {f"agent-{i}" for i in new if not self.core.alive[i - 1]}
+                checked.difference_update(i for i in new if f"agent-{i}" in gone)
+                problems = [p for p in problems if not (p.split(" ", 1)[0] in gone and " did not say " in p)]
+                if problems and not self.stop_requested.is_set():
                     more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
                     self._status("error", reason=f"scenario mismatch: {problems[0]}{more}")
                     log.error("refused: %s%s", problems[0], more)
