@@ -25,6 +25,10 @@ SHAPES = PAPER_SHAPES + GENERATED_SHAPES
 PAPER_OBSTACLES = [[0.0, 1.5], [4.0, 3.0], [3.0, 8.8], [7.0, 5.0], [15.0, 16.0]]
 PAPER_TARGET = [14.0, 14.0]
 DEFAULT_START = (-4.0, -2.0)
+# The paper's runs start every agent at least this far from the target (23.01: the hexagon's agent
+# 5); a generated formation starts no nearer, so that every run is a journey past the obstacles
+PAPER_START_DISTANCE = 23.0
+OBSTACLE_START_CLEARANCE = 1.2  # no agent starts within an obstacle's action range (rho_m = 1)
 
 
 def paper_scenario_data(shape: str) -> dict[str, Any]:
@@ -115,12 +119,15 @@ def generated_scenario_data(
     target: tuple[float, float] = (PAPER_TARGET[0], PAPER_TARGET[1]),
     obstacles: list[list[float]] | None = None,
     jitter: float = 0.4,
+    min_distance: float = PAPER_START_DISTANCE,
 ) -> dict[str, Any]:
     """Raw mapping for a generated formation of ``n`` agents in the paper's environment.
 
     The formation faces the target (leader in front); agents start at their slots around
-    ``start`` displaced by a seeded uniform jitter, backed off until no agent starts inside an
-    obstacle's action range.
+    ``start`` displaced by a seeded uniform jitter, backed off (away from the target) until every
+    agent is at least ``min_distance`` from the target and none starts within
+    ``OBSTACLE_START_CLEARANCE`` of an obstacle: a large formation centred on ``start`` would
+    otherwise start with its leader next to the target.
     """
     if shape not in _GENERATORS:
         raise ConfigError(f"unknown shape {shape!r}; choose one of {', '.join(SHAPES)}")
@@ -138,11 +145,16 @@ def generated_scenario_data(
     centre = offsets.mean(axis=0)
     obs = np.asarray(obstacles, dtype=float).reshape(-1, 2)
     back = np.array([math.cos(heading), math.sin(heading)])
-    for step in range(200):
+    goal = np.asarray(target, dtype=float)
+    for step in range(10_000):
         origin = np.asarray(start) - step * 0.5 * back
         q0 = origin - centre + offsets + noise
-        if len(obs) == 0 or np.min(np.linalg.norm(q0[:, None, :] - obs[None], axis=2)) > 1.2:
+        far = np.min(np.linalg.norm(q0 - goal, axis=1)) >= min_distance
+        clear = len(obs) == 0 or np.min(np.linalg.norm(q0[:, None, :] - obs[None], axis=2)) > OBSTACLE_START_CLEARANCE
+        if far and clear:
             break
+    else:  # pragma: no cover - backing off always clears a finite set of obstacles
+        raise ConfigError(f"--shape {shape}: found no start clear of the obstacles")
     return {
         "name": f"{shape}-{n}",
         "seed": seed,
