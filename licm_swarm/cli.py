@@ -251,8 +251,9 @@ def up(
         "--restart-after", help="Restart killed agents this many ticks later.")] = None,
     failover: Annotated[bool, typer.Option("--failover/--no-failover", help="A live agent takes over when the leader dies.")] = True,
     topology: Annotated[str, typer.Option(
-        "--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.",
-        envvar="LICM_TOPOLOGY")] = "peer",
+        "--topology", help="auto (default): peer below 48 agents, router from 48; peer: gossip mesh on loopback; "
+                           "router: supervisor routes, others are clients.",
+        envvar="LICM_TOPOLOGY")] = "auto",
     run_id: RunIdOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
@@ -271,8 +272,8 @@ def up(
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
 
-    if topology not in ("peer", "router"):
-        fail(f"--topology {topology!r}: use peer or router")
+    if topology not in ("auto", "peer", "router"):
+        fail(f"--topology {topology!r}: use auto, peer or router")
     _check_run_id(run_id)
     _check_out(out, force)
     scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze,

@@ -12,7 +12,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Protocol, Sequence
 
 ENV_SUPERVISED = "LICM_SUPERVISED_BY"  # the supervisor's pid, set in each child's environment
 _PR_SET_PDEATHSIG = 1
@@ -80,11 +80,28 @@ class GcPauses:
 
 # --- stopping children -----------------------------------------------------------------------
 
+
+class ChildProcess(Protocol):
+    """What stopping needs of a child: a :class:`subprocess.Popen`, or one forked by the launcher."""
+
+    @property
+    def pid(self) -> int: ...
+
+    @property
+    def returncode(self) -> int | None: ...
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
+
+    def send_signal(self, sig: int) -> None: ...
+
+
 # (signal, seconds to wait for the processes to end after it); None: only wait (they were asked to stop)
 Escalation = Sequence[tuple["signal.Signals | None", float]]
 
 
-def _send(popen: subprocess.Popen, sig: int, group: bool) -> None:
+def _send(popen: ChildProcess, sig: int, group: bool) -> None:
     with contextlib.suppress(ProcessLookupError, PermissionError):
         if group:
             os.killpg(popen.pid, sig)
@@ -92,7 +109,7 @@ def _send(popen: subprocess.Popen, sig: int, group: bool) -> None:
             popen.send_signal(sig)
 
 
-def stop_processes(popens: Sequence[subprocess.Popen], steps: Escalation, group: bool = False) -> None:
+def stop_processes(popens: Sequence[ChildProcess], steps: Escalation, group: bool = False) -> None:
     """Stop ``popens`` step by step: at each ``(signal, wait)`` send ``signal`` (None: nothing) to
     those still running, then wait up to ``wait`` seconds for them to end; every one that ended is
     reaped.  With ``group`` (children started with ``start_new_session=True``) each signal goes to

@@ -2,7 +2,8 @@
 
 ``up`` opens the hub session first (peer mode listening on a free loopback port, or a router
 with ``--topology router``), then starts the world and one OS process per agent with
-``subprocess`` (never fork a process that holds a Zenoh session).  ``supervise`` launches
+the pre-imported launcher (:mod:`licm_swarm.launcher`: forked from a process that holds no Zenoh
+session and no thread, so no child pays the imports), or with ``subprocess`` (``launch="exec"``).  ``supervise`` launches
 nothing: it joins an existing Zenoh network (roles started elsewhere, e.g. containers).  Both
 wait for every liveliness token, start the run, record the world's telemetry into the same run
 directory as ``sim``, carry out process faults, and stop every child they started at the end,
@@ -30,14 +31,28 @@ from licm_swarm import seal, wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
+from licm_swarm.launcher import Launcher, LauncherGone
 from licm_swarm.outcome import exit_code, summary_line
-from licm_swarm.proc import ENV_SUPERVISED, settle_heap, stop_processes
+from licm_swarm.proc import ENV_SUPERVISED, ChildProcess, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 from licm_swarm.zsession import Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
+TOPOLOGIES = ("auto", "peer", "router")
+# --topology auto: the peer mesh up to here, the router from this many agents on.  Measured
+# (lockstep, polygon, 2 cores, two runs each, ticks/s peer vs router; up -> first tick): N = 24:
+# 166-199 vs 173-182, 1.3 vs 0.9 s; N = 48: 86-91 vs 81-84, 3.7 vs 1.5-1.9 s; N = 64: 52-90 vs
+# 62-115, 5.8 vs 1.2-1.6 s; N = 100: the mesh (N^2 / 2 connections) aborts in start-up
+ROUTER_FROM = 48
+
+
+def choose_topology(topology: str, n: int) -> str:
+    """The topology ``up`` runs: ``auto`` picks by the number of agents (:data:`ROUTER_FROM`)."""
+    if topology == "auto":
+        return "router" if n >= ROUTER_FROM else "peer"
+    return topology
 
 
 def is_complete(reason: str) -> bool:
@@ -64,7 +79,7 @@ class ScenarioMismatch(Exception):
 @dataclass
 class Child:
     name: str
-    popen: subprocess.Popen
+    popen: ChildProcess
     log_path: Path
     agent_id: int | None = None
     expected_exit: bool = False  # killed on purpose by a fault
@@ -76,7 +91,7 @@ class Child:
 
 @dataclass
 class UpOptions:
-    topology: str = "peer"  # peer: gossip mesh; router: the supervisor routes, children are clients
+    topology: str = "auto"  # peer: gossip mesh; router: the supervisor routes, children are clients; auto: by size
     host: str = "127.0.0.1"
     startup_timeout: float = 60.0
     plots: bool = True
@@ -88,6 +103,7 @@ class UpOptions:
     connect: tuple[str, ...] = ()  # up: the hub also connects here (e.g. an outside router)
     wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
     wait_for_timeout: float = 300.0
+    launch: str = "fork"  # fork: through the pre-imported launcher; exec: a fresh `python -m` per role
 
 
 @dataclass
@@ -148,6 +164,17 @@ class Supervisor:
         self.detections: list[dict[str, Any]] = []
         self.observers: set[str] = set()  # outside sessions' liveliness tokens (--wait-for)
         self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
+        self.launcher: Launcher | None = None
+        self.topology = choose_topology(options.topology, self.form.n)
+
+    def _spawn(self, name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
+        if self.launcher is None:
+            return spawn(name, module, args, log_dir, agent_id)
+        log_path = log_dir / f"{name}.log"
+        try:
+            return Child(name, self.launcher.spawn(name, module, args, log_path), log_path, agent_id)
+        except LauncherGone as exc:
+            raise RunAborted(str(exc)) from None
 
     # -- callbacks (tiny: they only queue) ---------------------------------------------------------
     def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
@@ -181,7 +208,8 @@ class Supervisor:
 
     def _restart_agent(self, agent: int) -> None:
         old = self.agents[agent]
-        child = spawn(old.name, "licm_swarm.agent.node", [*self.child_args, "--id", str(agent), "--rejoin"], old.log_path.parent, agent)
+        args = [*self.child_args, "--id", str(agent), "--rejoin"]
+        child = self._spawn(old.name, "licm_swarm.agent.node", args, old.log_path.parent, agent)
         self.children.append(child)
         self.agents[agent] = child
         self._write_processes()
@@ -194,7 +222,7 @@ class Supervisor:
             return open_session(self.options.attach), self.options.attach
         host = self.options.host
         self.hub = f"tcp/{host}:{free_port(host)}"
-        router = self.options.topology == "router"
+        router = self.topology == "router"
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
         hub_ep = Endpoints(mode="router" if router else "peer", listen=(self.hub, *outside), connect=self.options.connect)
         if outside or self.options.connect or self.options.wait_for:
@@ -213,9 +241,9 @@ class Supervisor:
         self.child_args = ["--scenario", str(self.run_dir / "scenario.json"), "--run-id", self.run_id, *child_ep.to_args()]
         # the world waits for the start only so long: a --wait-for barrier needs it to wait longer
         hold = ["--startup-timeout", f"{self.options.startup_timeout + self.options.wait_for_timeout:g}"] if self.options.wait_for else []
-        self.children.append(spawn("world", "licm_swarm.world.node", [*self.child_args, *hold], log_dir))
+        self.children.append(self._spawn("world", "licm_swarm.world.node", [*self.child_args, *hold], log_dir))
         for a in range(1, self.form.n + 1):
-            child = spawn(f"agent-{a}", "licm_swarm.agent.node", [*self.child_args, "--id", str(a)], log_dir, a)
+            child = self._spawn(f"agent-{a}", "licm_swarm.agent.node", [*self.child_args, "--id", str(a)], log_dir, a)
             self.children.append(child)
             self.agents[a] = child
         self._write_processes()
@@ -248,6 +276,8 @@ class Supervisor:
             signal.signal(s, interrupt)
         t_up = time.monotonic()
         try:
+            if writer is not None and self.options.launch == "fork":
+                self.launcher = Launcher()  # its imports run while the network opens
             try:
                 session, child_ep = self._open_network()
             except zenoh.ZError as exc:
@@ -295,6 +325,8 @@ class Supervisor:
                 signal.signal(s, signal.SIG_IGN)  # a second signal must not lose the results
             self.faults.resume_all()
             stop_children(self.children, session, self.keys)
+            if self.launcher is not None:
+                self.launcher.close()
             if session is not None:
                 session.close()
         try:
@@ -407,7 +439,8 @@ class Supervisor:
         extra = {
             "run_id": self.run_id,
             "clock": self.scenario.clock.mode,
-            "topology": "attached" if self.options.attach is not None else self.options.topology,
+            "topology": "attached" if self.options.attach is not None else self.topology,
+            "topology_asked": None if self.options.attach is not None else self.options.topology,
             "processes": {c.name: c.pid for c in self.children},
             "exit_codes": {f"{c.name}/{c.pid}": c.popen.returncode for c in self.children},
             **links.totals(in_flight),

@@ -1,0 +1,93 @@
+"""The pre-imported launcher forks the run's roles only while it has a single thread, the forked
+roles open working Zenoh sessions, and no child outlives the launcher."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from licm_swarm import wire
+from licm_swarm.launcher import Launcher
+from licm_swarm.proc import kill_process_group, pid_alive, wait_gone
+from licm_swarm.scenarios import resolve
+from licm_swarm.zsession import Endpoints, free_port, open_session
+
+from .conftest import wait_for
+
+
+def _threads(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/task"))
+
+
+@pytest.fixture
+def launcher():
+    la = Launcher(start_new_session=True)
+    try:
+        yield la
+    finally:
+        la.close()
+        kill_process_group(la.popen)
+
+
+def test_forked_agents_open_sessions_while_the_launcher_stays_single_threaded(launcher: Launcher, tmp_path: Path) -> None:
+    scenario = tmp_path / "scenario.json"
+    scenario.write_text(resolve("triangle").model_dump_json())
+    port = free_port()
+    run_id = "launchertest"
+    keys = wire.Keys(run_id)
+    seen: set[str] = set()
+    with open_session(Endpoints("peer", listen=(f"tcp/127.0.0.1:{port}",))) as session:
+        sub = session.liveliness().declare_subscriber(keys.alive_agents, lambda s: seen.add(str(s.key_expr)), history=True)
+        children = []
+        for a in (1, 2):
+            argv = ["--scenario", str(scenario), "--run-id", run_id, "--id", str(a), "--mode", "peer",
+                    "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
+            children.append(launcher.spawn(f"agent-{a}", "licm_swarm.agent.node", argv, tmp_path / f"agent-{a}.log"))
+            # the first child's session is up before the second fork: the launcher still has one thread
+            assert wait_for(lambda a=a: keys.alive_agent(a) in seen, 20), (tmp_path / f"agent-{a}.log").read_text()
+            assert _threads(launcher.popen.pid) == 1
+        for c in children:
+            assert int(open(f"/proc/{c.pid}/stat").read().rsplit(")", 1)[1].split()[1]) == launcher.popen.pid  # ppid
+            assert _threads(c.pid) > 1  # the child's own Zenoh runtime
+        children[0].send_signal(signal.SIGTERM)
+        assert children[0].wait(10) == 0  # the agent's own SIGTERM handling: a clean stop, reaped by the launcher
+        sub.undeclare()
+    # closing the launcher stops the child still running
+    launcher.close()
+    assert wait_gone(children[1].pid, 10)
+    assert children[1].poll() is not None
+
+
+def test_a_role_that_fails_reports_its_exit_code(launcher: Launcher, tmp_path: Path) -> None:
+    child = launcher.spawn("agent-x", "licm_swarm.agent.node", ["--scenario", str(tmp_path / "missing.json"), "--run-id", "r",
+                                                                "--id", "1"], tmp_path / "x.log")
+    assert child.wait(20) == 2  # a missing scenario file: bad input
+    assert "missing.json" in (tmp_path / "x.log").read_text()
+
+
+def test_the_launcher_refuses_to_fork_with_a_thread_running(tmp_path: Path) -> None:
+    # without the single-thread setting numpy's BLAS starts a pool when the role modules load
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    p = subprocess.Popen([sys.executable, "-m", "licm_swarm.launcher"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         env=env, start_new_session=True)
+    try:
+        assert p.stdout is not None and p.stdin is not None
+        assert "ready" in json.loads(p.stdout.readline())
+        if _threads(p.pid) == 1:
+            pytest.skip("this numpy starts no BLAS thread at import: nothing to refuse")
+        p.stdin.write(json.dumps({"name": "a", "module": "licm_swarm.agent.node", "argv": ["--help"],
+                                  "log": str(tmp_path / "a.log")}).encode() + b"\n")
+        p.stdin.flush()
+        answer = json.loads(p.stdout.readline())
+        assert answer.get("refused") == "a" and "threads" in answer["why"]
+        assert not (tmp_path / "a.log").exists()
+    finally:
+        kill_process_group(p)
+    assert not pid_alive(p.pid)
