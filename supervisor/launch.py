@@ -470,7 +470,8 @@ class Supervisor:
         return exit_code(metrics)
 
     def _write_processes(self) -> None:
-        data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub,
+        data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub, "topology": self.topology,
+                "launcher": self.launcher.popen.pid if self.launcher is not None else None,
                 "world": self.children[0].pid if self.children else None,
                 "agents": {str(a): c.pid for a, c in self.agents.items()}}
         (self.run_dir / "processes.json").write_text(json.dumps(data, indent=2) + "\n")

@@ -29,7 +29,7 @@ def read_json(path: Path) -> dict | None:
         return None
 
 
-def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | None = None, topology: str = "peer",
+def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | None = None, topology: str = "auto",
        timeout: float = 600.0, watch: Callable[[Group, dict], None] | None = None, extra: list[str] | None = None,
        run_to_k_max: bool = True) -> dict:
     """One ``licm-swarm up --shape polygon --agents n`` run into ``out``; returns its metrics.
@@ -57,7 +57,7 @@ def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | 
             if processes is None:
                 time.sleep(0.02)
         if processes is not None:
-            g.adopt([processes["world"], *processes["agents"].values()])
+            g.adopt([processes["world"], *processes["agents"].values(), *([processes["launcher"]] if processes.get("launcher") else [])])
             if watch is not None:
                 watch(g, processes)
         try:

@@ -12,7 +12,7 @@ from typing import IO, Any, Iterable, Iterator, Sequence
 from licm_swarm.proc import pid_alive, stop_processes, wait_gone
 
 PYTHON = sys.executable
-__all__ = ["Group", "group", "pid_alive", "proc_status", "wait_gone"]
+__all__ = ["Group", "group", "pid_alive", "proc_pss_kb", "proc_status", "wait_gone"]
 
 
 class Group:
@@ -69,3 +69,16 @@ def proc_status(pid: int) -> dict[str, int]:
             key, value = line.split(":", 1)
             out[key] = int(value.split()[0])
     return out
+
+
+def proc_pss_kb(pid: int) -> int | None:
+    """Proportional set size of ``pid`` in kB (``/proc/<pid>/smaps_rollup``: each shared page counted
+    once across the processes sharing it), or None if the process is gone."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None

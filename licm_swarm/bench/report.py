@@ -41,6 +41,14 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
     "startup": ("Startup: up -> first tick (s)", [
         ("N", "n", "d"), ("median", "up_to_first_tick_s_median", ".2f"), ("runs", "up_to_first_tick_s", "list"),
     ]),
+    "scale": ("Scale: many agents, up -> first tick, tick rate, memory (PSS: shared pages counted once; MB)", [
+        ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),
+        ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("incidental loss", "incidental_loss", "d"),
+        ("start->target", "start_distance", ".1f"), ("final->target", "final_target_distance", ".1f"),
+        ("PSS sum", "pss_total_mb", ",.0f"), ("RSS sum", "rss_total_mb", ",.0f"), ("largest RSS", "largest_rss_mb", ".0f"),
+        ("agent PSS", "agent_pss_mb_median", ".1f"), ("bare PSS", "bare_pss_mb", ".1f"), ("agent/bare", "agent_over_bare", ".2f"),
+        ("complete", "complete", "s"),
+    ]),
     "liveness": ("Failure detection: SIGKILL -> liveliness DELETE", [
         ("kills", "kills", "d"), ("median ms", "median_ms", ".2f"), ("max ms", "max_ms", ".2f"), ("min ms", "min_ms", ".2f"),
         ("missed", "missed", "d"),

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-SECTIONS = ("floor", "lockstep", "realtime", "engine", "memory", "startup", "liveness")
+SECTIONS = ("floor", "lockstep", "realtime", "engine", "memory", "startup", "liveness", "scale")
 
 
 @dataclass(frozen=True)
@@ -40,17 +40,21 @@ class Plan:
     memory_n: int = 6
     memory_k_max: int = 400
     memory_rate: float = 50.0
-    startup_sizes: tuple[int, ...] = (6, 24)
+    startup_sizes: tuple[int, ...] = (6, 24, 100)  # with the default topology (auto: the router from 48)
     startup_repeats: int = 3
     startup_k_max: int = 20
     liveness_kills: int = 20
+    lockstep_floor_seconds: float = 3.0  # the floor measured again right before each lockstep run (back to back)
+    scale_sizes: tuple[int, ...] = (100, 250)
+    scale_k_max: dict[int, int] = field(default_factory=lambda: {100: 600, 250: 300})
 
 
 FULL = Plan()
 QUICK = Plan(
     floor_sizes=(3, 6), floor_seconds=0.5, floor_direct_topologies=(), lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
     realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, realtime_floor=False, engine_steps={6: 200, 100: 100, 1000: 30},
-    memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5,
+    memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5, lockstep_floor_seconds=0.5,
+    scale_sizes=(48,), scale_k_max={48: 100},
 )
 
 
@@ -157,7 +161,7 @@ class Runner:
                 for t, cb in runs for n in p.floor_sizes]
 
     def lockstep(self) -> list[dict]:
-        from licm_swarm.bench import emulator, profile
+        from licm_swarm.bench import emulator, floor, profile
 
         p = self.plan
         rows = []
@@ -166,20 +170,20 @@ class Runner:
                 k = p.lockstep_k_max.get(n, 200)
 
                 def one(n: int = n, topo: str = topo, k: int = k) -> dict:
+                    # the plain barrier first, then the emulator: back to back, so both see the same machine
+                    f = floor.measure(n, topo, duration=p.lockstep_floor_seconds)
                     s = profile.profile_up(n, k, self._run_dir(f"lockstep-{n}-{topo}"), topo)
                     c = s["cpu_ms_per_tick"]
-                    return {"n": n, "topology": topo, "k_max": k, **emulator.figures(s["metrics"]),
-                            "world_cpu_ms_per_tick": c.get("world"), "agent_cpu_ms_per_tick": c.get("agent_mean"),
-                            "supervisor_cpu_ms_per_tick": c.get("supervisor"), "total_cpu_ms_per_tick": c.get("total"),
-                            "threads_ms_per_tick": s.get("threads_ms_per_tick"), "_pids": s["_pids"]}
+                    row = {"n": n, "topology": topo, "k_max": k, **emulator.figures(s["metrics"]),
+                           "world_cpu_ms_per_tick": c.get("world"), "agent_cpu_ms_per_tick": c.get("agent_mean"),
+                           "supervisor_cpu_ms_per_tick": c.get("supervisor"), "total_cpu_ms_per_tick": c.get("total"),
+                           "threads_ms_per_tick": s.get("threads_ms_per_tick"), "_pids": [*s["_pids"], *f.get("pids", [])],
+                           "floor_ticks_per_s": f.get("ticks_per_s")}
+                    fl, t = row["floor_ticks_per_s"], row.get("ticks_per_s")
+                    row["ratio_to_floor"] = (t / fl) if (fl and t) else None
+                    return row
 
-                rows.append(self._row(one, f"lockstep n={n} {topo} k_max={k}", n=n, topology=topo))
-        floor = {(r["n"], r["topology"]): r.get("ticks_per_s") for r in self.results["sections"].get("floor", [])
-                 if r.get("callbacks", "indirect") == "indirect"}
-        for r in rows:
-            f = floor.get((r["n"], r["topology"]))
-            r["floor_ticks_per_s"] = f
-            r["ratio_to_floor"] = (r["ticks_per_s"] / f) if (f and r.get("ticks_per_s")) else None
+                rows.append(self._row(one, f"lockstep n={n} {topo} k_max={k} (after the floor, back to back)", n=n, topology=topo))
         return rows
 
     def realtime(self) -> list[dict]:
@@ -241,6 +245,13 @@ class Runner:
 
             rows.append(self._row(one, f"startup n={n} x{p.startup_repeats}", n=n))
         return rows
+
+    def scale(self) -> list[dict]:
+        from licm_swarm.bench import scale
+
+        p = self.plan
+        return [self._row(functools.partial(scale.measure, n, self._run_dir(f"scale-{n}"), p.scale_k_max.get(n, 300)),
+                          f"scale n={n} k_max={p.scale_k_max.get(n, 300)} (topology auto)", n=n) for n in p.scale_sizes]
 
     def liveness(self) -> list[dict]:
         from licm_swarm.bench import liveness
