@@ -80,28 +80,40 @@ def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Qu
     return session.declare_queryable(key(prefix, seal.role), answer)
 
 
-def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 2.0) -> list[str]:
+# up to this many roles are asked one key each; more are asked with one wildcard query (every role answers it)
+ASK_EACH_UP_TO = 16
+
+
+def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 5.0) -> list[str]:
     """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer
     within ``timeout``.  A role whose token is up may not have its queryable known to the network
     yet (the declarations travel on their own): roles that did not answer are asked again until
-    the timeout."""
+    the timeout.  A few roles are asked on their own keys (the world checks agents as they come up:
+    a wildcard query each time would make every agent already up answer again, N^2 / 2 replies
+    over a start-up); many at once (``supervise``) with one wildcard query."""
     problems: dict[str, str] = {}
     pending = set(roles)
     deadline = time.monotonic() + timeout
     while pending:
-        target = key(prefix, next(iter(pending))) if len(pending) == 1 else key(prefix, "*")
-        for reply in session.get(target, timeout=max(0.05, deadline - time.monotonic())):
-            ok = getattr(reply, "ok", None)
-            if ok is None:
-                continue
-            seal = ScenarioSeal.parse(ok.payload.to_bytes())
-            # a reply must come from the key of the role it names (no one answers for another role)
-            if seal is None or seal.role not in pending or str(ok.key_expr) != key(prefix, seal.role):
-                continue
-            pending.discard(seal.role)
-            line = mine.mismatch(seal)
-            if line:
-                problems[seal.role] = line
+        left = max(0.05, deadline - time.monotonic())
+        if len(pending) == 1 or len(pending) > ASK_EACH_UP_TO:
+            targets = [key(prefix, next(iter(pending))) if len(pending) == 1 else key(prefix, "*")]
+        else:
+            targets = [key(prefix, role) for role in sorted(pending)]
+        queries = [session.get(target, timeout=left) for target in targets]  # all in flight at once
+        for replies in queries:
+            for reply in replies:
+                ok = getattr(reply, "ok", None)
+                if ok is None:
+                    continue
+                seal = ScenarioSeal.parse(ok.payload.to_bytes())
+                # a reply must come from the key of the role it names (no one answers for another role)
+                if seal is None or seal.role not in pending or str(ok.key_expr) != key(prefix, seal.role):
+                    continue
+                pending.discard(seal.role)
+                line = mine.mismatch(seal)
+                if line:
+                    problems[seal.role] = line
         if not pending or time.monotonic() >= deadline:
             break
         time.sleep(0.05)
