@@ -35,9 +35,12 @@ def test_up_paper_shape_matches_sim_with_real_processes(shape, start, tmp_path, 
     pids = [procs["world"], *procs["agents"].values()]
     n = {"triangle": 3, "square": 4, "hexagon": 6}[shape]
     assert len(pids) == n + 1 and len(set(pids)) == n + 1 and procs["supervisor"] not in pids
-    # while the run goes, every one of them is a live OS process
+    # while the run goes, every one of them is a live OS process, forked by the launcher
     assert wait_for(lambda: (out / "trajectory.csv").stat().st_size > 200, timeout=30)
     assert all(pid_alive(p) for p in pids)
+    assert procs["launcher"] not in (*pids, procs["supervisor"]) and procs["topology"] == "peer"
+    parents = {int(open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[1]) for p in pids}
+    assert parents == {procs["launcher"]}
     code, stdout, stderr = proc.wait()
     assert code == 0, stderr
     assert wait_for(lambda: not any(pid_alive(p) for p in pids), timeout=5), "children outlived the run"
@@ -121,3 +124,14 @@ def test_polygon_24_completes(run_cli, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] and m["ticks"] > 0 and len(m["processes"]) == 25
     assert m["incidental_loss"] == 0
+    assert m["topology"] == "peer" and m["topology_asked"] == "auto"
+
+
+def test_a_large_run_takes_the_router_by_default(run_cli, tmp_path):
+    out = tmp_path / "p50"
+    code, _, err = run_cli(["up", "--shape", "polygon", "--agents", "50", "--set", "stop.k_max=20", "--out", str(out), "--quiet",
+                            "--no-plots"])
+    assert code == 1, err  # completed at k_max: a generated polygon starts 23 from the target
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["topology"] == "router" and m["topology_asked"] == "auto"
+    assert m["complete"] and m["ticks"] == 20 and m["reason"] == "k_max" and m["incidental_loss"] == 0
