@@ -15,6 +15,7 @@ paper's: the run travels (the figures say how far the leader got).
 from __future__ import annotations
 
 import math
+import select
 import statistics
 import subprocess
 import time
@@ -29,7 +30,7 @@ def _mb(kb: float | None) -> float | None:
     return None if kb is None else round(kb / 1024.0, 1)
 
 
-def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: float = 0.5) -> dict:
+def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: float = 0.2) -> dict:
     peak: dict = {}
     bare: dict = {}
 
@@ -38,10 +39,13 @@ def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: flo
         bare_args = ["--mode", "client", "--connect", processes["hub"]] if client else \
             ["--mode", "peer", "--connect", processes["hub"], "--listen", "tcp/127.0.0.1:0"]
         b = g.python("licm_swarm.bench.bare", *bare_args, stdout=subprocess.PIPE, env=child_env(), text=True)
-        bare["ready"] = b.stdout is not None and b.stdout.readline().strip() == "ready"
         roles = {"world": processes["world"], **{f"agent-{a}": p for a, p in processes["agents"].items()}}
         others = {k: processes[k] for k in ("supervisor", "launcher") if processes.get(k)}
         while any(pid_alive(p) for p in roles.values()):
+            if not bare.get("ready") and b.stdout is not None and select.select([b.stdout], [], [], 0)[0]:
+                bare["ready"] = b.stdout.readline().strip() == "ready"  # its imports take a while: the run is sampled meanwhile
+            if bare.get("ready"):
+                bare["pss_kB"] = max(bare.get("pss_kB", 0), proc_pss_kb(b.pid) or 0)
             pss = {name: proc_pss_kb(pid) for name, pid in {**roles, **others}.items()}
             if any(v is None for v in pss.values()):
                 break  # a process ended: the run is closing
@@ -53,7 +57,6 @@ def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: flo
                             largest=max(rss, key=lambda k: rss[k]), agent_pss_kB_median=statistics.median(agents),
                             agent_pss_kB_max=max(agents), world_pss_kB=pss["world"], processes=len(pss),
                             supervisor_pss_kB=pss.get("supervisor"), launcher_pss_kB=pss.get("launcher"))
-                bare["pss_kB"] = proc_pss_kb(b.pid)
             time.sleep(interval)
         b.terminate()
 
