@@ -28,13 +28,13 @@ from typing import NamedTuple
 
 import zenoh
 
-from licm_swarm import logs, seal, wire
+from licm_swarm import logs, seal, secure, wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child, settle_heap
 from licm_swarm.world import physics
-from licm_swarm.zsession import Endpoints, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, open_session
 
 log = logging.getLogger("licm_swarm.agent")
 
@@ -254,7 +254,7 @@ class AgentNode:
             session = open_session(self.endpoints)
         except zenoh.ZError as exc:
             log.error("cannot open Zenoh session: %s", exc)
-            return 3
+            return 2 if isinstance(exc, AccessRefused) else 3  # refused by the router (secure run), or unreachable
         if self.rejoin:
             # a restarted agent learns who is still there: everyone is dead until their token is
             # seen (the subscriber's history below). Only ever taking agents off the dead list: a
@@ -308,14 +308,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", default="peer")
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--listen", action="append", default=[])
+    parser.add_argument("--secure", type=Path, help="credentials directory of a secure run (licm_swarm/secure.py)")
     parser.add_argument("--rejoin", action="store_true", help="restarted after a crash: learn who is alive first")
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
     try:
         scenario = load_json(args.scenario)
-        node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.rejoin)
-    except (ConfigError, ValueError) as exc:
+        ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))
+        if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
+            ep = secure.role_endpoints(ep, args.secure, f"agent-{args.id}", args.run_id, scenario.n)
+        node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin)
+    except (ConfigError, ValueError, secure.SecureError) as exc:
         log.error("%s", exc)
         return 2
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -145,6 +145,22 @@ ConnectOpt = Annotated[Optional[list[str]], typer.Option(
 ListenOpt = Annotated[Optional[list[str]], typer.Option("--listen", help="Endpoint to listen on (env LICM_ZENOH_LISTEN).")]
 RunIdOpt = Annotated[Optional[str], typer.Option("--run-id", help="Key prefix licm/<run-id>/.", envvar="LICM_RUN_ID")]
 WaitOpt = Annotated[float, typer.Option("--wait", help="Seconds to wait for the router / peers to come up.", envvar="LICM_WAIT")]
+SecureOpt = Annotated[Optional[Path], typer.Option(
+    "--secure", help="Secure run: the credentials made by `licm-swarm secure init` (that DIR, or this role's own "
+                     "subdirectory); TLS + mTLS + user/password through a router with access control (docs/deploy.md).",
+    envvar="LICM_SECURE_DIR")]
+
+
+def _secure(ep, path: Path | None, role: str, run_id: str | None = None, n: int | None = None):
+    """``--secure``: the role's endpoints with its credentials (licm_swarm/secure.py), or one line and exit 2."""
+    if path is None:
+        return ep
+    from licm_swarm import secure
+
+    try:
+        return secure.role_endpoints(ep, path, role, run_id, n)
+    except secure.SecureError as exc:
+        fail(str(exc))
 
 
 def _check_clock(clock: str | None, rate: float | None) -> None:
@@ -250,9 +266,9 @@ def up(
     restart_after: Annotated[Optional[int], typer.Option(
         "--restart-after", help="Restart killed agents this many ticks later.")] = None,
     failover: Annotated[bool, typer.Option("--failover/--no-failover", help="A live agent takes over when the leader dies.")] = True,
-    topology: Annotated[str, typer.Option(
+    topology: Annotated[Optional[str], typer.Option(
         "--topology", help="peer: gossip mesh on loopback (default); router: supervisor routes, others are clients.",
-        envvar="LICM_TOPOLOGY")] = "peer",
+        envvar="LICM_TOPOLOGY")] = None,
     run_id: RunIdOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
@@ -267,12 +283,21 @@ def up(
     )] = 0,
     wait_for_timeout: Annotated[float, typer.Option(
         "--wait-for-timeout", help="Seconds --wait-for waits (then the run is aborted).")] = 300.0,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="TLS + mTLS + user/password through the supervisor's router, which enforces per-role access rules; "
+                         "fresh credentials in the run directory (docs/deploy.md).")] = False,
+    secure_dir: Annotated[Optional[Path], typer.Option(
+        "--secure-dir", help="With --secure: use these credentials (licm-swarm secure init) instead of fresh ones.",
+        envvar="LICM_SECURE_DIR")] = None,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
 
-    if topology not in ("peer", "router"):
+    if topology not in (None, "peer", "router"):
         fail(f"--topology {topology!r}: use peer or router")
+    secure = secure or secure_dir is not None
+    if secure:
+        run_id = _up_secure_checks(topology, listen, connect, wait_for, secure_dir, run_id)
     _check_run_id(run_id)
     _check_out(out, force)
     scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze,
@@ -282,8 +307,45 @@ def up(
     for line in feasibility.warnings(scenario):
         typer.echo(line, err=True)
     outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)
-    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force, **outside))
+    if secure_dir is not None:
+        _secure_dir_fits(secure_dir, run_id, scenario.n)
+    code = run_up(scenario, out, UpOptions(topology=topology or "peer", plots=plots, progress=progress, run_id=run_id, force_out=force,
+                                           secure=secure, secure_dir=secure_dir, **outside))
     raise typer.Exit(code)
+
+
+def _up_secure_checks(topology: str | None, listen: list[str] | None, connect: list[str] | None, wait_for: int,
+                      secure_dir: Path | None, run_id: str | None) -> str | None:
+    """``up --secure``: flags that contradict it get one line; returns the run id (a given DIR's, if none was asked for)."""
+    from licm_swarm import secure
+
+    if topology == "peer":
+        fail("--secure --topology peer: a secure run goes through one router that enforces the access rules "
+             "(up --secure uses --topology router)")
+    if wait_for:
+        fail("--secure --wait-for: outside sessions have no credentials in a secure run (the access rules admit only the "
+             "run's roles)")
+    plain = secure.insecure_endpoints([*(listen or []), *(connect or [])])
+    if plain:
+        fail(f"--secure: {plain[0]} is not TLS; use tls/HOST:PORT endpoints")
+    if secure_dir is None:
+        return run_id
+    try:
+        creds = secure.resolve(secure_dir, secure.ROUTER)
+    except secure.SecureError as exc:
+        fail(str(exc))
+    if run_id is not None and run_id != creds.run_id:
+        fail(f"--run-id {run_id}: --secure-dir {secure_dir} was made for run id {creds.run_id!r} (its access rules name it)")
+    return creds.run_id
+
+
+def _secure_dir_fits(secure_dir: Path, run_id: str | None, n: int) -> None:
+    from licm_swarm import secure
+
+    try:
+        secure.check_run(secure.resolve(secure_dir, secure.ROUTER), run_id or "", n)
+    except secure.SecureError as exc:
+        fail(str(exc))
 
 
 def _up_network(scenario: Scenario, listen: list[str] | None, connect: list[str] | None, wait_for: int, timeout: float) -> dict:
@@ -344,6 +406,7 @@ def supervise(
     wait: WaitOpt = 60.0,
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
+    secure_dir: SecureOpt = None,
 ) -> None:
     """Supervise roles started elsewhere: wait for their tokens, start, watch and record the run.
 
@@ -358,7 +421,7 @@ def supervise(
     _check_faults_possible(scenario)
     _check_process_faults_supported(
         scenario, "supervise", "it owns no process (the roles run elsewhere); remove them, or run the scenario with licm-swarm up")
-    ep = _role_endpoints(scenario, mode or "client", connect, listen, wait)
+    ep = _secure(_role_endpoints(scenario, mode or "client", connect, listen, wait), secure_dir, "supervisor", run_id, scenario.n)
     zsession.announce("supervise", f"the world's and agents 1..{scenario.n}'s liveliness tokens (up to {wait:g} s), run {run_id!r}")
     code = run_up(scenario, out, UpOptions(plots=plots, progress=progress, run_id=run_id, attach=ep, startup_timeout=wait, force_out=force))
     raise typer.Exit(code)
@@ -375,6 +438,7 @@ def world(
     listen: ListenOpt = None,
     run_id: RunIdOpt = "default",
     wait: WaitOpt = 60.0,
+    secure_dir: SecureOpt = None,
 ) -> None:
     """The world role alone (e.g. in a container); with --mode router it is also the Zenoh router."""
     from licm_swarm import zsession
@@ -384,7 +448,7 @@ def world(
     become_supervised_child()
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
-    ep = _role_endpoints(scenario, mode, connect, listen, wait)
+    ep = _secure(_role_endpoints(scenario, mode, connect, listen, wait), secure_dir, "world", run_id, scenario.n)
     timeout = max(wait, 60.0)
     zsession.announce("world", f"the supervisor's start and agents 1..{scenario.n} (up to {timeout:g} s), run {run_id!r}")
     assert run_id is not None  # the option's default is "default"
@@ -404,6 +468,7 @@ def agent(
     run_id: RunIdOpt = "default",
     wait: WaitOpt = 60.0,
     rejoin: Annotated[bool, typer.Option("--rejoin", help="Restarted after a crash: learn who is alive first.")] = False,
+    secure_dir: SecureOpt = None,
 ) -> None:
     """One agent role alone (e.g. in a container)."""
     import signal as _signal
@@ -417,7 +482,7 @@ def agent(
     scenario = load_scenario(shape, config, agents, set_)
     if not 1 <= agent_id <= scenario.n:
         fail(f"--id {agent_id}: not an agent id in 1..{scenario.n}")
-    ep = _role_endpoints(scenario, mode, connect, listen, wait)
+    ep = _secure(_role_endpoints(scenario, mode, connect, listen, wait), secure_dir, f"agent-{agent_id}", run_id, scenario.n)
     zsession.announce(f"agent {agent_id}", f"the world's ticks (they start when the supervisor starts the run), run {run_id!r}")
     assert run_id is not None  # the option's default is "default"
     node = AgentNode(scenario, agent_id, run_id, ep, rejoin)
@@ -431,6 +496,7 @@ def agent(
 def router(
     listen: ListenOpt = None,
     connect: ConnectOpt = None,
+    secure_dir: SecureOpt = None,
 ) -> None:
     """A Zenoh router (a Python session in router mode) for agents in client mode."""
     import signal as _signal
@@ -444,9 +510,12 @@ def router(
             problem = zsession.endpoint_problem(v, listening=flag == "--listen")
             if problem:
                 fail(f"{flag} {v}: {problem}")
-    endpoints = Endpoints(mode="router", listen=tuple(listen or ["tcp/0.0.0.0:7447"]), connect=tuple(connect or [])).with_env()
+    default_listen = "tls/0.0.0.0:7447" if secure_dir is not None else "tcp/0.0.0.0:7447"
+    endpoints = Endpoints(mode="router", listen=tuple(listen or [default_listen]), connect=tuple(connect or [])).with_env()
+    endpoints = _secure(endpoints, secure_dir, "router")
     typer.echo(f"licm-swarm router: starting, listening on {', '.join(endpoints.listen)}"
-               + (f", connecting to {', '.join(endpoints.connect)}" if endpoints.connect else ""), err=True)
+               + (f", connecting to {', '.join(endpoints.connect)}" if endpoints.connect else "")
+               + ("; secure: TLS + mTLS + user/password, access control" if endpoints.secure else ""), err=True)
     stop = threading.Event()
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         _signal.signal(sig, lambda *_: stop.set())
@@ -611,6 +680,40 @@ def _repair(run_dir: Path) -> None:
 def repair(run_dir: Annotated[Path, typer.Argument(help="A run directory whose supervisor could not finish.")]) -> None:
     """Recompute metrics.json and trajectory.npz of a partial run from its streamed CSV and events."""
     _repair(run_dir)
+
+
+secure_app = typer.Typer(no_args_is_help=True, help="Credentials of secure runs (TLS, mTLS, user/password, access control).")
+app.add_typer(secure_app, name="secure")
+
+
+@secure_app.command("init")
+def secure_init(
+    directory: Annotated[Path, typer.Argument(help="New (or empty) directory for the credentials.")],
+    shape: ShapeOpt = None,
+    agents: AgentsOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    run_id: Annotated[str, typer.Option("--run-id", help="The run id the access rules are made for.", envvar="LICM_RUN_ID")] = "default",
+    host: Annotated[Optional[list[str]], typer.Option(
+        "--host", help="A name or address the router is reached at (repeatable; its certificate's subjectAltName). "
+                       "Default: localhost, 127.0.0.1, router, world (compose's service names).")] = None,
+    days: Annotated[int, typer.Option("--days", min=1, max=3650, help="Validity of the certificates.")] = 30,
+) -> None:
+    """Generate a secure run's CA, certificates, passwords and the router's access rules (from the scenario) into DIRECTORY."""
+    from licm_swarm import secure
+
+    _check_run_id(run_id)
+    scenario = load_scenario(shape, config, agents, set_)
+    try:
+        written = secure.init(directory, run_id, scenario.n, tuple(host) if host else secure.DEFAULT_HOSTS, days)
+    except secure.SecureError as exc:
+        fail(str(exc))
+    except OSError as exc:
+        fail(f"{directory}: {exc.strerror or exc}")
+    # names only: nothing secret is ever printed
+    typer.echo(f"{directory}: CA, router certificate ({', '.join(host or secure.DEFAULT_HOSTS)}), credentials of "
+               f"world, supervisor and agents 1..{scenario.n}, access rules for run {run_id!r} ({len(written)} files; "
+               f"private keys and passwords mode 0600)")
 
 
 @app.command()

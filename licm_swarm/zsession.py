@@ -37,6 +37,9 @@ class Endpoints:
     multicast_scouting: bool = False
     connect_timeout_ms: int = 10_000  # how long to wait for a router/peer that is not up yet
     extra: tuple[tuple[str, str], ...] = field(default=())  # (json5 path, json5 value) pairs
+    # a secure run (licm_swarm/secure.py): this role's credentials directory (a child of ``up``: the
+    # directory made by ``secure init``, which it resolves to its own); TLS, mTLS, user/password, ACL
+    secure: str | None = None
 
     def with_env(self, env: Mapping[str, str] | None = None) -> Endpoints:
         env = os.environ if env is None else env
@@ -56,6 +59,8 @@ class Endpoints:
             args += ["--connect", ep]
         for ep in self.listen:
             args += ["--listen", ep]
+        if self.secure:
+            args += ["--secure", self.secure]
         return args
 
 
@@ -101,9 +106,21 @@ def make_config(ep: Endpoints) -> zenoh.Config:
     # wait for a router or peer that is not up yet instead of failing at once
     conf.insert_json5("connect/timeout_ms", json.dumps(ep.connect_timeout_ms))
     conf.insert_json5("connect/exit_on_failure", "true")
+    if ep.secure:
+        from licm_swarm import secure
+
+        plain = secure.insecure_endpoints([*ep.connect, *ep.listen])
+        if plain:
+            raise ValueError(f"a secure session takes only tls/ endpoints, not {', '.join(plain)}")
+        for path, value in secure.zenoh_settings(secure.resolve(ep.secure, None)):
+            conf.insert_json5(path, value)
     for path, value in ep.extra:
         conf.insert_json5(path, value)
     return conf
+
+
+class AccessRefused(zenoh.ZError):  # type: ignore[misc]  # final in the stubs only: subclassing works
+    """A secure session that the router (or this role, the router's certificate) refused: exit 2, not 3."""
 
 
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "vsock", "serial")
@@ -150,10 +167,19 @@ def open_session(ep: Endpoints) -> zenoh.Session:
         where += ("; " if where else "") + f"listening on {', '.join(ep.listen)}"
     if _role:
         print(f"licm-swarm {_role}: starting, Zenoh {ep.mode}" + (f", {where}" if where else ""), file=sys.stderr, flush=True)
+    if ep.secure and _role and ep.connect:
+        _preflight(ep)  # a role started by hand: a certificate the router refuses is said at once, not after --wait
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
         detail = _clean(str(exc))
+        if ep.secure and ep.connect:
+            from licm_swarm import secure
+
+            creds = secure.resolve(ep.secure, None)
+            why = next((w for w in (secure.diagnose(e, creds) for e in ep.connect) if w), None)
+            if why:
+                raise AccessRefused(why) from None
         if "Unable to connect" in detail and ep.connect:
             raise zenoh.ZError(f"cannot connect to {', '.join(ep.connect)} within {ep.connect_timeout_ms / 1000:g} s "
                                f"(is the router or peer up and reachable?)") from None
@@ -162,6 +188,19 @@ def open_session(ep: Endpoints) -> zenoh.Session:
         print(f"licm-swarm {_role}: " + (f"connected to {', '.join(ep.connect)}" if ep.connect else "session open")
               + (f"; waiting for {waits_for}" if waits_for else ""), file=sys.stderr, flush=True)
     return session
+
+
+def _preflight(ep: Endpoints) -> None:
+    """A TLS handshake with this role's certificate before Zenoh's own retries: a router that is not
+    this run's, or refuses the certificate, is an :class:`AccessRefused` now (one that is not up yet passes)."""
+    from licm_swarm import secure
+
+    assert ep.secure is not None
+    creds = secure.resolve(ep.secure, None)
+    for e in ep.connect:
+        why = secure.diagnose(e, creds, timeout=1.0, settle=0.2)
+        if why and " refused the session " not in why:  # the password is only judged by Zenoh's own handshake
+            raise AccessRefused(why)
 
 
 def free_port(host: str = "127.0.0.1") -> int:

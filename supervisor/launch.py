@@ -35,7 +35,7 @@ from licm_swarm.proc import ENV_SUPERVISED, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
-from licm_swarm.zsession import Endpoints, free_port, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
 
@@ -88,6 +88,8 @@ class UpOptions:
     connect: tuple[str, ...] = ()  # up: the hub also connects here (e.g. an outside router)
     wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
     wait_for_timeout: float = 300.0
+    secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
+    secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
 
 
 @dataclass
@@ -148,6 +150,7 @@ class Supervisor:
         self.detections: list[dict[str, Any]] = []
         self.observers: set[str] = set()  # outside sessions' liveliness tokens (--wait-for)
         self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
+        self.fresh_secure: Path | None = None  # credentials made for this run only (up --secure)
 
     # -- callbacks (tiny: they only queue) ---------------------------------------------------------
     def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
@@ -193,6 +196,8 @@ class Supervisor:
             self.hub = ",".join(self.options.attach.connect)
             return open_session(self.options.attach), self.options.attach
         host = self.options.host
+        if self.options.secure:
+            return self._open_secure_network(host)
         self.hub = f"tcp/{host}:{free_port(host)}"
         router = self.options.topology == "router"
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
@@ -206,6 +211,26 @@ class Supervisor:
             _err(f"licm-swarm up: {where}; run id {self.run_id}, keys {self.keys.prefix}/**{barrier}")
         child_ep = Endpoints(mode="client" if router else "peer", connect=(self.hub,), listen=() if router else (f"tcp/{host}:0",))
         return open_session(hub_ep), child_ep
+
+    def _open_secure_network(self, host: str) -> tuple[zenoh.Session, Endpoints]:
+        """``up --secure``: the hub is a TLS router with the run's access rules; every child is a
+        client with its own certificate and password (licm_swarm/secure.py)."""
+        from licm_swarm import secure
+
+        creds = self.options.secure_dir
+        if creds is None:  # fresh for this run; its secrets are deleted when the run ends (_drop_secrets)
+            creds = self.run_dir / "secure"
+            secure.init(creds, self.run_id, self.form.n, hosts=("localhost", host))
+            self.fresh_secure = creds
+        router = secure.resolve(creds, secure.ROUTER)
+        secure.check_run(router, self.run_id, self.form.n)
+        self.hub = f"tls/{host}:{free_port(host)}"  # the router's certificate names the host (and localhost)
+        outside = tuple(self.options.listen)
+        if outside:
+            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with credentials from {creds} "
+                 f"(Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**")
+        hub_ep = Endpoints(mode="router", listen=(self.hub, *outside), connect=self.options.connect, secure=str(router.directory))
+        return open_session(hub_ep), Endpoints(mode="client", connect=(self.hub,), secure=str(creds))
 
     def _launch(self, child_ep: Endpoints) -> None:
         log_dir = self.run_dir / "logs"
@@ -250,6 +275,8 @@ class Supervisor:
         try:
             try:
                 session, child_ep = self._open_network()
+            except AccessRefused as exc:  # a secure run's router refused this supervisor (or is not the run's)
+                raise (ScenarioMismatch(str(exc)) if attach else RunAborted(str(exc))) from None
             except zenoh.ZError as exc:
                 raise (NotConnected(str(exc)) if attach else RunAborted(f"zenoh: {exc}")) from None
             self._subscriptions = [  # kept referenced for the whole run
@@ -297,6 +324,10 @@ class Supervisor:
             stop_children(self.children, session, self.keys)
             if session is not None:
                 session.close()
+            if self.fresh_secure is not None:  # no one needs them any more: no private key stays in the run directory
+                from licm_swarm import secure
+
+                secure.drop_secrets(self.fresh_secure)
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
@@ -407,7 +438,8 @@ class Supervisor:
         extra = {
             "run_id": self.run_id,
             "clock": self.scenario.clock.mode,
-            "topology": "attached" if self.options.attach is not None else self.options.topology,
+            "topology": "attached" if self.options.attach is not None else "router" if self.options.secure else self.options.topology,
+            "secure": bool(self.options.secure or (self.options.attach is not None and self.options.attach.secure)),
             "processes": {c.name: c.pid for c in self.children},
             "exit_codes": {f"{c.name}/{c.pid}": c.popen.returncode for c in self.children},
             **links.totals(in_flight),

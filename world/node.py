@@ -43,11 +43,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from licm_swarm import logs, seal, wire
+from licm_swarm import logs, seal, secure, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
 from licm_swarm.world.core import KEEP_TICKS, WorldCore
-from licm_swarm.zsession import Endpoints, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, open_session
 
 log = logging.getLogger("licm_swarm.world")
 
@@ -259,7 +259,7 @@ class World:
             session = open_session(self.endpoints)
         except zenoh.ZError as exc:
             log.error("cannot open Zenoh session: %s", exc)
-            return 3
+            return 2 if isinstance(exc, AccessRefused) else 3  # refused by the router (secure run), or unreachable
         with session, contextlib.ExitStack() as declared:  # undeclared in reverse order: the token first
             declare = declared.enter_context
             declare(session.declare_subscriber(self.keys.all_agent_uplinks, self.inbox.offer))
@@ -424,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", default="peer")
     parser.add_argument("--connect", action="append", default=[])
     parser.add_argument("--listen", action="append", default=[])
+    parser.add_argument("--secure", type=Path, help="credentials directory of a secure run (licm_swarm/secure.py)")
     parser.add_argument("--startup-timeout", type=float, default=60.0)
     args = parser.parse_args(argv)
     logs.configure("world")
@@ -431,8 +432,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         scenario = load_json(args.scenario)
-        world = World(scenario, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.startup_timeout)
-    except (ConfigError, ValueError) as exc:
+        ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))
+        if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
+            ep = secure.role_endpoints(ep, args.secure, "world", args.run_id, scenario.n)
+        world = World(scenario, args.run_id, ep, args.startup_timeout)
+    except (ConfigError, ValueError, secure.SecureError) as exc:
         log.error("%s", exc)
         return 2
     return world.run()
