@@ -203,7 +203,7 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
                   (["declare_queryable", "reply"], [f"{p}/scenario/world"]),
                   (["query"], [f"{p}/scenario/*"])],
          egress=[seen, (["put"], [f"{p}/agent/*/*", f"{p}/ctl"]),
-                 (["reply"], [f"{p}/scenario/*"]), (["query"], [f"{p}/scenario/world"])])
+                 (["reply"], [f"{p}/scenario/*"]), (["query"], [f"{p}/scenario/world", f"{p}/scenario/*"])])
     role("supervisor",
          ingress=[(["put"], [f"{p}/ctl"]),
                   (["declare_subscriber"], [f"{p}/telemetry", f"{p}/status"]),
@@ -324,8 +324,8 @@ def diagnose(endpoint: str, creds: Credentials, timeout: float = 3.0, settle: fl
             except TimeoutError:
                 pass
     except ssl.SSLCertVerificationError as exc:
-        return (f"the router at {endpoint} is not trusted: its certificate {exc.verify_message} "
-                f"(not signed by the CA in {creds.file('ca.pem')}, or not made for host {host!r})")
+        return (f"the router at {endpoint} is not trusted: its certificate fails verification ({exc.verify_message}; "
+                f"not signed by the CA in {creds.file('ca.pem')}, or not made for host {host!r})")
     except ssl.SSLError as exc:
         return f"the router at {endpoint} refused this role's certificate ({exc.reason}; signed by another run's CA?)"
     except OSError:

@@ -177,7 +177,7 @@ def open_session(ep: Endpoints) -> zenoh.Session:
             from licm_swarm import secure
 
             creds = secure.resolve(ep.secure, None)
-            why = next((w for w in (secure.diagnose(e, creds) for e in ep.connect) if w), None)
+            why = next((w for w in (secure.diagnose(e, creds, settle=0.5) for e in ep.connect) if w), None)
             if why:
                 raise AccessRefused(why) from None
         if "Unable to connect" in detail and ep.connect:
