@@ -727,13 +727,37 @@ def compose(
     port: Annotated[int, typer.Option("--port", min=1, max=65535, help="Port of the world's Zenoh router.")] = 7447,
     run_id: Annotated[Optional[str], typer.Option(
         "--run-id", help="Default LICM_RUN_ID in the file (default: the scenario's name).")] = None,
+    secure_dir: Annotated[Optional[Path], typer.Option(
+        "--secure", help="A secure run with these credentials (licm-swarm secure init DIR --host world ...): TLS endpoints, "
+                         "each service mounts only its own credentials; the run id is the credentials'.")] = None,
 ) -> None:
     """Print a docker-compose file for the scenario: the world as router, one service per agent, a supervisor."""
     from licm_swarm.supervisor.compose import compose_yaml
 
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
-    typer.echo(compose_yaml(scenario, shape, agents, None if config is None else str(config), set_, image, port, run_id), nl=False)
+    if secure_dir is not None:
+        run_id = _compose_secure_run_id(secure_dir, run_id, scenario.n)
+    typer.echo(compose_yaml(scenario, shape, agents, None if config is None else str(config), set_, image, port, run_id,
+                            None if secure_dir is None else str(secure_dir)), nl=False)
+
+
+def _compose_secure_run_id(secure_dir: Path, run_id: str | None, n: int) -> str:
+    """``compose --secure DIR``: DIR fits the scenario and names compose's router host; the run id is DIR's."""
+    from licm_swarm import secure
+
+    try:
+        creds = secure.resolve(secure_dir, secure.ROUTER)
+        secure.check_run(creds, run_id or creds.run_id, n)
+        hosts = json.loads((secure_dir / secure.MANIFEST).read_text()).get("hosts", [])
+    except secure.SecureError as exc:
+        fail(str(exc))
+    except (OSError, ValueError) as exc:
+        fail(f"--secure {secure_dir}: cannot read {secure.MANIFEST}: {exc}")
+    if "world" not in hosts:
+        fail(f"--secure {secure_dir}: the router's certificate does not name the host 'world' (the compose service); "
+             f"make it with licm-swarm secure init DIR --host world ...")
+    return creds.run_id
 
 
 def main() -> None:

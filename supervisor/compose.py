@@ -32,6 +32,7 @@ DEFAULT_IMAGE = "licm-swarm:latest"
 DEFAULT_PORT = 7447
 CONFIG_DIR = "/etc/licm-swarm"  # where a --config file is mounted inside the containers
 RUNS_DIR = "/runs"
+SECRETS_DIR = "/run/secrets/licm-swarm"  # where a secure service finds its own credentials (read-only)
 STOP_GRACE = "60s"  # the supervisor may take this long to write its results after compose says stop
 
 Yaml = Union[dict, list, str, int, float, bool, None]
@@ -83,15 +84,27 @@ def document(
     image: str = DEFAULT_IMAGE,
     port: int = DEFAULT_PORT,
     run_id: str | None = None,
+    secure_dir: str | None = None,
 ) -> dict[str, Any]:
-    """The compose document as plain data (what :func:`render` writes and compose reads back)."""
+    """The compose document as plain data (what :func:`render` writes and compose reads back).
+
+    ``secure_dir`` (a directory made by ``licm-swarm secure init``, for this run id): TLS endpoints,
+    and each service mounts its own credentials only, read-only, at :data:`SECRETS_DIR`; every
+    service runs as LICM_UID:LICM_GID, who must be the owner of those files (their keys are 0600);
+    the run id is the one the access rules were made for, not a variable."""
     flags, mounts = scenario_flags(shape, agents, config, overrides)
     rid = run_id or default_run_id(scenario)
-    run_env = {"LICM_RUN_ID": "${LICM_RUN_ID:-%s}" % rid}
-    hub = f"tcp/world:{port}"
+    run_env = {"LICM_RUN_ID": "${LICM_RUN_ID:-%s}" % rid if secure_dir is None else rid}
+    hub = f"{'tcp' if secure_dir is None else 'tls'}/world:{port}"
     image = _escape(image)
+    owner = "${LICM_UID:-1000}:${LICM_GID:-1000}"
 
     def role(command: list[str], first: dict[str, Any] | None = None, volumes: tuple[str, ...] = (), **extra: Any) -> dict[str, Any]:
+        if secure_dir is not None:  # this service's own credentials, and nothing of the others'
+            name = "router" if command[0] == "world" else "supervisor" if command[0] == "supervise" else f"agent-{command[2]}"
+            command = [*command, "--secure", SECRETS_DIR]
+            volumes = (f"{_escape(_host_path(secure_dir))}/{name}:{SECRETS_DIR}:ro", *volumes)
+            extra.setdefault("user", owner)
         service: dict[str, Any] = {"image": image, **(first or {}), "command": command, "environment": dict(run_env)}
         if mounts or volumes:
             service["volumes"] = [*mounts, *volumes]
@@ -102,7 +115,7 @@ def document(
     probe = f"import socket; socket.create_connection(('127.0.0.1', {port}), 2).close()"
     services: dict[str, Any] = {
         "world": role(
-            ["world", *flags, "--mode", "router", "--listen", f"tcp/0.0.0.0:{port}"],
+            ["world", *flags, "--mode", "router", "--listen", f"{hub.partition('/')[0]}/0.0.0.0:{port}"],
             first={"build": "."},
             init=True,
             expose=[str(port)],
@@ -117,7 +130,7 @@ def document(
             depends_on=dict(world_up),
         )
     services["supervisor"] = role(
-        ["supervise", *flags, "--mode", "client", "--connect", hub, "--out", "%s/${LICM_RUN_ID:-%s}" % (RUNS_DIR, rid)],
+        ["supervise", *flags, "--mode", "client", "--connect", hub, "--out", f"{RUNS_DIR}/{run_env['LICM_RUN_ID']}"],
         first={"pull_policy": "never"},
         user="${LICM_UID:-1000}:${LICM_GID:-1000}",
         volumes=(f"./runs:{RUNS_DIR}",),
@@ -127,7 +140,7 @@ def document(
     return {"services": services}
 
 
-def header(scenario: Scenario, generator_args: list[str], run_id: str) -> str:
+def header(scenario: Scenario, generator_args: list[str], run_id: str, secure: bool = False) -> str:
     """The comment on top of the file: how it was made and how to run it."""
     cmd = shlex.join(["licm-swarm", "compose", *generator_args])
     lines = [
@@ -148,6 +161,12 @@ def header(scenario: Scenario, generator_args: list[str], run_id: str) -> str:
         "LICM_UID/LICM_GID (owner of the results, default 1000:1000, the image's user).",
         "The same flags work with docker-compose 1.29 (`docker-compose up ...`).",
     ]
+    if secure:
+        lines = [line.replace("tcp/world", "tls/world") for line in lines]
+        at = next(i for i, line in enumerate(lines) if line.startswith("Variables:"))
+        lines[at:at + 2] = [f"Secure (TLS, mTLS, user/password, the router's access rules): run id {run_id}, fixed by",
+                        "the credentials; each service mounts only its own. LICM_UID/LICM_GID: every service's user,",
+                        "the owner of the credentials (`LICM_UID=$(id -u) LICM_GID=$(id -g) docker compose up ...`)."]
     return "".join(f"# {line.replace(chr(10), ' ').replace(chr(13), ' ')}".rstrip() + "\n" for line in lines)
 
 
@@ -203,6 +222,7 @@ def compose_yaml(
     image: str = DEFAULT_IMAGE,
     port: int = DEFAULT_PORT,
     run_id: str | None = None,
+    secure_dir: str | None = None,
 ) -> str:
     """The whole file, header included, for the scenario the flags name."""
     rid = run_id or default_run_id(scenario)
@@ -221,5 +241,7 @@ def compose_yaml(
         args += ["--port", str(port)]
     if run_id is not None:
         args += ["--run-id", run_id]
-    doc = document(scenario, shape, agents, config, overrides, image, port, run_id)
-    return render(doc, header(scenario, args, rid))
+    if secure_dir is not None:
+        args += ["--secure", secure_dir]
+    doc = document(scenario, shape, agents, config, overrides, image, port, run_id, secure_dir)
+    return render(doc, header(scenario, args, rid, secure_dir is not None))

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -25,6 +27,8 @@ import zenoh
 from licm_swarm import secure, wire
 from licm_swarm.zsession import Endpoints, free_port, make_config, open_session
 from tests.e2e.conftest import read_json, trajectory, wait_for
+
+CLI = [sys.executable, "-m", "licm_swarm.cli"]
 
 
 def session(creds: Path | None, connect: str, timeout_s: float = 1.5, ca: Path | None = None) -> zenoh.Session:
@@ -226,3 +230,39 @@ def test_up_secure_equals_sim_under_attack_and_leaves_no_secret(start, tmp_path)
     for text in texts:
         assert "PRIVATE KEY" not in text
         assert not any(s and s in text for s in secrets_seen)
+
+
+# -- compose ---------------------------------------------------------------------------------------
+
+
+def test_secure_compose_file_passes_docker_compose_config(tmp_path):
+    from tests.e2e.test_compose import DOCKER_COMPOSE, clean_env, compose_config, generate
+
+    if DOCKER_COMPOSE is None:
+        pytest.skip("docker-compose not installed (CI: apt-get install -y --no-install-recommends docker-compose)")
+    creds = tmp_path / "creds"
+    secure.init(creds, "sq-1", 4)  # the default hosts name compose's `world` service
+    path = tmp_path / "docker-compose.secure.yml"
+    path.write_text(generate("--shape", "square", "--secure", str(creds)))
+    cfg = compose_config(path, clean_env(LICM_RUN_ID="ignored", LICM_UID="1234", LICM_GID="1234"))
+    services = cfg["services"]
+    assert set(services) == {"world", "agent-1", "agent-2", "agent-3", "agent-4", "supervisor"}
+    own = {"world": "router", "supervisor": "supervisor", **{f"agent-{i}": f"agent-{i}" for i in range(1, 5)}}
+    for name, svc in services.items():
+        cmd = svc["command"]
+        assert cmd[-2:] == ["--secure", "/run/secrets/licm-swarm"], name
+        endpoints = [cmd[i + 1] for i, a in enumerate(cmd) if a in ("--connect", "--listen")]
+        assert endpoints and all(e.startswith("tls/") for e in endpoints), (name, endpoints)
+        assert svc["environment"] == {"LICM_RUN_ID": "sq-1"}  # the credentials' run id, whatever the variable says
+        assert svc["user"] == "1234:1234"  # the owner of the 0600 keys
+        mounts = [v for v in svc["volumes"] if "/run/secrets/" in str(v)]
+        # this service's own credentials, read-only, and no one else's
+        assert mounts == [f"{creds}/{own[name]}:/run/secrets/licm-swarm:ro"], (name, svc["volumes"])
+    assert services["supervisor"]["command"][-4:-2] == ["--out", "/runs/sq-1"]
+    # a directory for another fleet, or one whose router certificate does not name `world`, is refused in one line
+    res = subprocess.run([*CLI, "compose", "--shape", "hexagon", "--secure", str(creds)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and "made for run id 'sq-1' with 4 agents" in res.stderr
+    other = tmp_path / "other"
+    secure.init(other, "sq-1", 4, hosts=["10.0.0.1"])
+    res = subprocess.run([*CLI, "compose", "--shape", "square", "--secure", str(other)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "does not name the host 'world'" in res.stderr
