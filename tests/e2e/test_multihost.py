@@ -168,14 +168,25 @@ def events(run_dir: Path, kind: str) -> list[dict]:
     return [e for e in rows if e["kind"] == kind]
 
 
-def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, kill_after_tick: int = 100) -> dict:
-    """World + supervisor on host 1, agents alternating over hosts 2 and 3; returns facts for the asserts."""
+def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, kill_after_tick: int = 100,
+               secure_dir: Path | None = None) -> dict:
+    """World + supervisor on host 1, agents alternating over hosts 2 and 3; returns facts for the asserts.
+
+    ``secure_dir``: a secure run (TLS, mTLS, user/password, the world's router enforcing the access
+    rules), with credentials made here for the world's address."""
     n = {"triangle": 3, "hexagon": 6}[shape]
     world_ns, *agent_hosts = lan.hosts
-    hub = f"tcp/{lan.addr[world_ns]}:{PORT}"
-    common = ["--shape", shape, "--run-id", f"mh-{shape}-{secrets.token_hex(3)}", "--wait", "30"]
+    proto = "tcp" if secure_dir is None else "tls"
+    hub = f"{proto}/{lan.addr[world_ns]}:{PORT}"
+    run_id = f"mh-{shape}-{secrets.token_hex(3)}"
+    common = ["--shape", shape, "--run-id", run_id, "--wait", "30"]
+    if secure_dir is not None:
+        from licm_swarm import secure
+
+        secure.init(secure_dir, run_id, n, hosts=[lan.addr[world_ns]])
+        common += ["--secure", str(secure_dir)]
     t0 = time.monotonic()
-    world = lan.start(world_ns, "world", ["world", *common, "--mode", "router", "--listen", f"tcp/0.0.0.0:{PORT}"])
+    world = lan.start(world_ns, "world", ["world", *common, "--mode", "router", "--listen", f"{proto}/0.0.0.0:{PORT}"])
     where = {i: agent_hosts[(i - 1) % len(agent_hosts)] for i in range(1, n + 1)}
     agents = {i: lan.start(where[i], f"agent-{i}", ["agent", "--id", str(i), *common, "--mode", "client", "--connect", hub])
               for i in range(1, n + 1)}
@@ -189,6 +200,13 @@ def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, k
     assert wait_for(lambda: lan.python(other, probe.replace("sys.argv[1]", f"'{lan.addr[world_ns]}'")).returncode == 0, timeout=10)
     refused = lan.python(other, probe.replace("sys.argv[1]", "'127.0.0.1'"))
     assert refused.returncode != 0 and "ConnectionRefused" in refused.stderr, "an agent host shares the world's loopback"
+    intruder = None
+    if secure_dir is not None:  # from an agent's host, a Zenoh client without credentials cannot open a session
+        plain = ("import json, zenoh; c = zenoh.Config(); c.insert_json5('mode', '\"client\"'); "
+                 "c.insert_json5('scouting/multicast/enabled', 'false'); c.insert_json5('connect/timeout_ms', '1000'); "
+                 f"c.insert_json5('connect/endpoints', json.dumps(['tcp/{lan.addr[world_ns]}:{PORT}'])); "
+                 "c.insert_json5('connect/exit_on_failure', 'true'); zenoh.open(c)")
+        intruder = lan.python(other, plain).returncode
 
     killed_at = None
     if kill_agent is not None:
@@ -210,7 +228,8 @@ def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, k
         [r.name for r in roles if r.popen.poll() is None]
     assert not any(pid_alive(r.pid) for r in roles)
     codes = {r.name: r.popen.returncode for r in roles}
-    return {"code": code, "log": sup.log(), "wall_s": wall, "killed_at": killed_at, "codes": codes, "where": where}
+    return {"code": code, "log": sup.log(), "wall_s": wall, "killed_at": killed_at, "codes": codes, "where": where,
+            "intruder": intruder}
 
 
 def summary(shape: str, m: dict, facts: dict) -> str:
@@ -264,3 +283,18 @@ def test_killed_agent_on_another_host_is_detected_and_the_rest_arrive(lan, tmp_p
     # from the tick the world noticed, agent 2's body stays where it stopped
     q = trajectory(out)
     assert np.all(q[noticed:, 1] == q[noticed, 1])
+
+
+def test_secure_run_across_namespaces_equals_sim(lan, tmp_path, sim_runs):
+    """The same over TLS with every role authenticated and the access rules on: still the engine to 1e-9."""
+    out = tmp_path / "secure-hexagon"
+    facts = run_across(lan, "hexagon", out, secure_dir=tmp_path / "creds")
+    assert facts["code"] == 0, facts["log"]
+    assert all(c == 0 for c in facts["codes"].values()), facts["codes"]
+    m = json.loads((out / "metrics.json").read_text())
+    print(summary("hexagon, secure", m, facts))
+    assert m["secure"] is True and m["topology"] == "attached"
+    assert m["complete"] and m["arrived"] and m["incidental_loss"] == 0 and m["delivered"] == m["sent"] > 0
+    q, q_sim = trajectory(out), trajectory(sim_runs / "hexagon")
+    assert q.shape == q_sim.shape and np.max(np.abs(q - q_sim)) <= 1e-9
+    assert facts["intruder"] is not None and facts["intruder"] != 0, "a client without credentials joined the secure run"
