@@ -225,7 +225,7 @@ class Supervisor:
         router = secure.resolve(creds, secure.ROUTER)
         secure.check_run(router, self.run_id, self.form.n)
         self.hub = f"tls/{host}:{free_port(host)}"  # the router's certificate names the host (and localhost)
-        outside = tuple(self.options.listen)
+        outside = tuple(_bind_free_port(e) for e in self.options.listen)
         if outside:
             _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with credentials from {creds} "
                  f"(Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**")
@@ -439,7 +439,6 @@ class Supervisor:
             "run_id": self.run_id,
             "clock": self.scenario.clock.mode,
             "topology": "attached" if self.options.attach is not None else "router" if self.options.secure else self.options.topology,
-            "secure": bool(self.options.secure or (self.options.attach is not None and self.options.attach.secure)),
             "processes": {c.name: c.pid for c in self.children},
             "exit_codes": {f"{c.name}/{c.pid}": c.popen.returncode for c in self.children},
             **links.totals(in_flight),
@@ -457,6 +456,8 @@ class Supervisor:
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,
         }
+        if self.options.secure or (self.options.attach is not None and self.options.attach.secure):
+            extra["secure"] = True  # (only then: the metrics of a plain run are as they were)
         metrics = writer.close(complete, reason, extra)
         if complete and self.options.plots:
             from licm_swarm.supervisor import plots
@@ -609,7 +610,7 @@ def _bind_free_port(endpoint: str) -> str:
     proto, _, address = endpoint.partition("/")
     host, _, rest = address.rpartition(":")
     port, sep, tail = rest.partition("?")
-    if proto in ("tcp", "udp") and port == "0" and host:
+    if proto in ("tcp", "udp", "tls") and port == "0" and host:
         return f"{proto}/{host}:{free_port(host.strip('[]'))}" + (sep + tail if sep else "")
     return endpoint
 
