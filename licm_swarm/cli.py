@@ -307,6 +307,8 @@ def up(
     for line in feasibility.warnings(scenario):
         typer.echo(line, err=True)
     outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)
+    if secure:  # the scenario's [zenoh] endpoints too
+        _up_secure_checks(topology, list(outside["listen"]), list(outside["connect"]), wait_for, None, run_id)
     if secure_dir is not None:
         _secure_dir_fits(secure_dir, run_id, scenario.n)
     code = run_up(scenario, out, UpOptions(topology=topology or "peer", plots=plots, progress=progress, run_id=run_id, force_out=force,
@@ -325,9 +327,12 @@ def _up_secure_checks(topology: str | None, listen: list[str] | None, connect: l
     if wait_for:
         fail("--secure --wait-for: outside sessions have no credentials in a secure run (the access rules admit only the "
              "run's roles)")
-    plain = secure.insecure_endpoints([*(listen or []), *(connect or [])])
+    if connect:
+        fail("--secure --connect: the hub of a secure run is its only router (it holds the access rules); "
+             "to run through another router, start the roles by hand (docs/deploy.md)")
+    plain = secure.insecure_endpoints(listen or [])
     if plain:
-        fail(f"--secure: {plain[0]} is not TLS; use tls/HOST:PORT endpoints")
+        fail(f"--secure --listen {plain[0]}: not TLS; use tls/HOST:PORT")
     if secure_dir is None:
         return run_id
     try:

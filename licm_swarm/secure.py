@@ -28,7 +28,10 @@ import ssl
 import stat
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from licm_swarm.zsession import Endpoints
 
 ENV_SECURE_DIR = "LICM_SECURE_DIR"
 MANIFEST = "manifest.json"
@@ -345,7 +348,7 @@ def permissions_problems(directory: Path) -> list[str]:
     return out
 
 
-def role_endpoints(ep: Any, path: Path | str, role: str, run_id: str | None = None, n: int | None = None) -> Any:
+def role_endpoints(ep: Endpoints, path: Path | str, role: str, run_id: str | None = None, n: int | None = None) -> Endpoints:
     """A role's :class:`licm_swarm.zsession.Endpoints` made secure with ``--secure PATH``: the role
     joins as a client of the router (or, in router mode, is the router: then it holds the ACL and
     uses ``router/``), over ``tls/`` endpoints only.  Contradictions are a :class:`SecureError`."""

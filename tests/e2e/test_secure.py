@@ -160,6 +160,17 @@ def test_refused_role_says_so_in_one_line_and_exits_2(fleet, run_cli, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize(("flags", "expected"), [
+    (["--topology", "peer"], "--secure --topology peer: a secure run goes through one router"),
+    (["--wait-for", "1"], "--secure --wait-for: outside sessions have no credentials"),
+    (["--listen", "tcp/127.0.0.1:0"], "--secure --listen tcp/127.0.0.1:0: not TLS"),
+])
+def test_up_secure_refuses_contradictory_flags(run_cli, tmp_path, flags, expected):
+    code, out, err = run_cli(["up", "--secure", "--shape", "triangle", "--out", str(tmp_path / "run"), *flags], timeout=60)
+    assert code == 2 and err.count("\n") == 1 and expected in err, err
+    assert not (tmp_path / "run").exists()  # refused before anything started
+
+
 def forged_cmd(agent: int, k: int) -> bytes:
     """A well-formed command for ``agent`` at tick ``k`` that would drive it away at full speed."""
     return wire.encode_cmd(agent, k, (5.0, -5.0), False, False, [], {}, None)
