@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import seal, wire
+from licm_swarm import seal, secure, wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
@@ -215,8 +215,6 @@ class Supervisor:
     def _open_secure_network(self, host: str) -> tuple[zenoh.Session, Endpoints]:
         """``up --secure``: the hub is a TLS router with the run's access rules; every child is a
         client with its own certificate and password (licm_swarm/secure.py)."""
-        from licm_swarm import secure
-
         creds = self.options.secure_dir
         if creds is None:  # fresh for this run; its secrets are deleted when the run ends (_drop_secrets)
             creds = self.run_dir / "secure"
@@ -275,6 +273,8 @@ class Supervisor:
         try:
             try:
                 session, child_ep = self._open_network()
+            except secure.SecureError as exc:  # up --secure: credentials that cannot be made or used here
+                raise RunAborted(str(exc)) from None
             except AccessRefused as exc:  # a secure run's router refused this supervisor (or is not the run's)
                 raise (ScenarioMismatch(str(exc)) if attach else RunAborted(str(exc))) from None
             except zenoh.ZError as exc:
@@ -325,8 +325,6 @@ class Supervisor:
             if session is not None:
                 session.close()
             if self.fresh_secure is not None:  # no one needs them any more: no private key stays in the run directory
-                from licm_swarm import secure
-
                 secure.drop_secrets(self.fresh_secure)
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
