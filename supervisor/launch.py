@@ -216,7 +216,7 @@ class Supervisor:
         """``up --secure``: the hub is a TLS router with the run's access rules; every child is a
         client with its own certificate and password (licm_swarm/secure.py)."""
         creds = self.options.secure_dir
-        if creds is None:  # fresh for this run; its secrets are deleted when the run ends (_drop_secrets)
+        if creds is None:  # fresh for this run; its secrets are deleted when the run ends (run: secure.drop_secrets)
             creds = self.run_dir / "secure"
             secure.init(creds, self.run_id, self.form.n, hosts=("localhost", host))
             self.fresh_secure = creds
