@@ -172,8 +172,7 @@ def _is_ip(text: str) -> bool:
 
 # Zenoh's ACL message kinds (eclipse-zenoh 1.10); "ingress" is what the router takes from a client,
 # "egress" what it sends to that client.  A rule allows a message when one of its key expressions
-# *includes* the message's key expression.
-DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_token"]
+# *includes* the message's key expression (so a rule for a wildcard declaration names the wildcard).
 
 
 def acl_rules(run_id: str, n: int) -> dict[str, Any]:
@@ -195,9 +194,12 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
         subjects.append({"id": name, "cert_common_names": [name], "usernames": [name]})
         policies.append({"id": name, "rules": ids, "subjects": [name]})
 
-    # Every role may learn of the others' declarations (egress): a client only sends a put to the
-    # router while it knows of a matching subscriber, and declarations carry no run data.
-    seen = (DECLARATIONS, [f"{p}/**"])
+    # Declarations a role must learn of (egress), and only those: a declared publisher sends its puts
+    # to the router only while it knows of a matching subscriber, a liveliness subscriber sees the
+    # tokens the router tells it of, a query goes where queryables are known.
+    def seen(subscribers: list[str], tokens: list[str]) -> list[tuple[list[str], list[str]]]:
+        return [(["declare_subscriber"], subscribers), (["liveliness_token"], tokens), (["declare_queryable"], [f"{p}/scenario/*"])]
+
     role("world",
          ingress=[(["put"], [f"{p}/world/**", f"{p}/telemetry", f"{p}/status"]),
                   (["declare_subscriber"], [f"{p}/agent/*/*", f"{p}/ctl"]),
@@ -205,14 +207,16 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
                   (["liveliness_token"], [f"{p}/alive/world"]),
                   (["declare_queryable", "reply"], [f"{p}/scenario/world"]),
                   (["query"], [f"{p}/scenario/*"])],
-         egress=[seen, (["put"], [f"{p}/agent/*/*", f"{p}/ctl"]),
+         egress=[*seen([f"{p}/world/*/*", f"{p}/telemetry", f"{p}/status"], [f"{p}/alive/agent/*"]),
+                 (["put"], [f"{p}/agent/*/*", f"{p}/ctl"]),
                  (["reply"], [f"{p}/scenario/*"]), (["query"], [f"{p}/scenario/world", f"{p}/scenario/*"])])
     role("supervisor",
          ingress=[(["put"], [f"{p}/ctl"]),
                   (["declare_subscriber"], [f"{p}/telemetry", f"{p}/status"]),
                   (["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**", f"{p}/observer/**"]),
                   (["query"], [f"{p}/scenario/*"])],
-         egress=[seen, (["put"], [f"{p}/telemetry", f"{p}/status"]), (["reply"], [f"{p}/scenario/*"])])
+         egress=[*seen([f"{p}/ctl"], [f"{p}/alive/**", f"{p}/observer/**"]),
+                 (["put"], [f"{p}/telemetry", f"{p}/status"]), (["reply"], [f"{p}/scenario/*"])])
     for i in range(1, n + 1):
         me = f"agent-{i}"
         role(me,
@@ -222,7 +226,8 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
                       (["liveliness_token"], [f"{p}/alive/agent/{i}"]),
                       (["declare_queryable", "reply"], [f"{p}/scenario/{me}"]),
                       (["query"], [f"{p}/scenario/world"])],
-             egress=[seen, (["put"], [f"{p}/world/state/{i}", f"{p}/world/rx/{i}", f"{p}/ctl"]),
+             egress=[*seen([f"{p}/agent/*/*"], [f"{p}/alive/world", f"{p}/alive/agent/*"]),
+                     (["put"], [f"{p}/world/state/{i}", f"{p}/world/rx/{i}", f"{p}/ctl"]),
                      (["reply"], [f"{p}/scenario/world"]), (["query"], [f"{p}/scenario/{me}", f"{p}/scenario/*"])])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

@@ -277,3 +277,30 @@ def test_secure_compose_file_passes_docker_compose_config(tmp_path):
     secure.init(other, "sq-1", 4, hosts=["10.0.0.1"])
     res = subprocess.run([*CLI, "compose", "--shape", "square", "--secure", str(other)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "does not name the host 'world'" in res.stderr
+
+
+def test_roles_by_hand_all_under_the_rules_equal_sim(start, tmp_path):
+    """A separate router holds the rules; the world, every agent and the supervisor are its clients
+    (the one set-up where every role's rules are exercised, declared publishers included)."""
+    from licm_swarm.scenarios import resolve
+    from licm_swarm.supervisor.sim import run_sim
+
+    creds = tmp_path / "creds"
+    secure.init(creds, "byhand", 3)
+    port = free_port()
+    hub = f"tls/127.0.0.1:{port}"
+    router = start(["router", "--listen", hub, "--secure", str(creds / "router")])
+    common = ["--shape", "triangle", "--run-id", "byhand", "--wait", "30", "--mode", "client", "--connect", hub]
+    roles = [start(["world", *common, "--secure", str(creds)])]
+    roles += [start(["agent", "--id", str(i), *common, "--secure", str(creds / f"agent-{i}")]) for i in (1, 2, 3)]
+    out = tmp_path / "run"
+    code, stdout, stderr = start(["supervise", *common[:-4], "--connect", hub, "--secure", str(creds), "--out", str(out),
+                                  "--quiet", "--no-plots"]).wait(timeout=120)
+    assert code == 0, stderr
+    assert [r.wait(timeout=30)[0] for r in roles] == [0, 0, 0, 0]  # every role exits by itself after the stop
+    assert router.popen.poll() is None  # (the router routes until it is stopped)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["secure"] is True and m["arrived"] and m["incidental_loss"] == 0
+    assert run_sim(resolve("triangle"), tmp_path / "sim", plots=False, echo=lambda *_: None) == 0
+    q, q_sim = trajectory(out), trajectory(tmp_path / "sim")
+    assert q.shape == q_sim.shape and np.max(np.abs(q - q_sim)) <= 1e-9

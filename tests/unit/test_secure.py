@@ -101,6 +101,9 @@ def test_access_rules_read_back_are_least_privilege(made):
         assert allowed(me, "ingress", "declare_queryable") == {f"{p}/scenario/{me}"}
         assert allowed(me, "egress", "put") == {f"{p}/world/state/{i}", f"{p}/world/rx/{i}", f"{p}/ctl"}
         assert allowed(me, "ingress", "delete") == set()
+        # of the others' declarations only those it needs: the world's subscriber to what it puts, the tokens it watches
+        assert allowed(me, "egress", "declare_subscriber") == {f"{p}/agent/*/*"}
+        assert allowed(me, "egress", "liveliness_token") == {f"{p}/alive/world", f"{p}/alive/agent/*"}
     assert allowed("supervisor", "ingress", "put") == {f"{p}/ctl"}
     assert allowed("supervisor", "ingress", "liveliness_token") == set()
     assert allowed("world", "ingress", "put") == {f"{p}/world/**", f"{p}/telemetry", f"{p}/status"}
