@@ -3,7 +3,9 @@
 Settings come from the scenario's ``[zenoh]`` section, then environment variables
 (``LICM_ZENOH_MODE``, ``LICM_ZENOH_CONNECT``, ``LICM_ZENOH_LISTEN``: comma-separated endpoints),
 then command-line flags, the last one given winning.  Multicast scouting is off unless asked for:
-processes find each other through explicit endpoints (and gossip among peers).
+processes find each other through explicit endpoints (and gossip among peers).  A secure run
+(``Endpoints.secure``, the roles' ``--secure DIR``) adds TLS with client certificates, user/password
+and, on the router, the access rules (``licm_swarm/secure.py``), the same way for every role.
 """
 
 from __future__ import annotations
