@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import seal, wire
+from licm_swarm import seal, secure, wire
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
@@ -37,7 +37,7 @@ from licm_swarm.proc import ENV_SUPERVISED, ChildProcess, settle_heap, stop_proc
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
-from licm_swarm.zsession import Endpoints, free_port, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
 TOPOLOGIES = ("auto", "peer", "router")
@@ -104,6 +104,8 @@ class UpOptions:
     wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
     wait_for_timeout: float = 300.0
     launch: str = "fork"  # fork: through the pre-imported launcher; exec: a fresh `python -m` per role
+    secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
+    secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
 
 
 @dataclass
@@ -164,8 +166,10 @@ class Supervisor:
         self.detections: list[dict[str, Any]] = []
         self.observers: set[str] = set()  # outside sessions' liveliness tokens (--wait-for)
         self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
+        self.fresh_secure: Path | None = None  # credentials made for this run only (up --secure)
         self.launcher: Launcher | None = None
-        self.topology = choose_topology(options.topology, self.form.n)
+        # a secure run goes through the hub's router, which holds the access rules
+        self.topology = "router" if options.secure else choose_topology(options.topology, self.form.n)
 
     def _spawn(self, name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
         if self.launcher is None:
@@ -221,6 +225,8 @@ class Supervisor:
             self.hub = ",".join(self.options.attach.connect)
             return open_session(self.options.attach), self.options.attach
         host = self.options.host
+        if self.options.secure:
+            return self._open_secure_network(host)
         self.hub = f"tcp/{host}:{free_port(host)}"
         router = self.topology == "router"
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
@@ -234,6 +240,24 @@ class Supervisor:
             _err(f"licm-swarm up: {where}; run id {self.run_id}, keys {self.keys.prefix}/**{barrier}")
         child_ep = Endpoints(mode="client" if router else "peer", connect=(self.hub,), listen=() if router else (f"tcp/{host}:0",))
         return open_session(hub_ep), child_ep
+
+    def _open_secure_network(self, host: str) -> tuple[zenoh.Session, Endpoints]:
+        """``up --secure``: the hub is a TLS router with the run's access rules; every child is a
+        client with its own certificate and password (licm_swarm/secure.py)."""
+        creds = self.options.secure_dir
+        if creds is None:  # fresh for this run; its secrets are deleted when the run ends (run: secure.drop_secrets)
+            creds = self.run_dir / "secure"
+            secure.init(creds, self.run_id, self.form.n, hosts=("localhost", host))
+            self.fresh_secure = creds
+        router = secure.resolve(creds, secure.ROUTER)
+        secure.check_run(router, self.run_id, self.form.n)
+        self.hub = f"tls/{host}:{free_port(host)}"  # the router's certificate names the host (and localhost)
+        outside = tuple(_bind_free_port(e) for e in self.options.listen)
+        if outside:
+            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with credentials from {creds} "
+                 f"(Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**")
+        hub_ep = Endpoints(mode="router", listen=(self.hub, *outside), connect=self.options.connect, secure=str(router.directory))
+        return open_session(hub_ep), Endpoints(mode="client", connect=(self.hub,), secure=str(creds))
 
     def _launch(self, child_ep: Endpoints) -> None:
         log_dir = self.run_dir / "logs"
@@ -280,6 +304,10 @@ class Supervisor:
                 self.launcher = Launcher()  # its imports run while the network opens
             try:
                 session, child_ep = self._open_network()
+            except secure.SecureError as exc:  # up --secure: credentials that cannot be made or used here
+                raise RunAborted(str(exc)) from None
+            except AccessRefused as exc:  # a secure run's router refused this supervisor (or is not the run's)
+                raise (ScenarioMismatch(str(exc)) if attach else RunAborted(str(exc))) from None
             except zenoh.ZError as exc:
                 raise (NotConnected(str(exc)) if attach else RunAborted(f"zenoh: {exc}")) from None
             self._subscriptions = [  # kept referenced for the whole run
@@ -329,6 +357,8 @@ class Supervisor:
                 self.launcher.close()
             if session is not None:
                 session.close()
+            if self.fresh_secure is not None:  # no one needs them any more: no private key stays in the run directory
+                secure.drop_secrets(self.fresh_secure)
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
@@ -458,6 +488,8 @@ class Supervisor:
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,
         }
+        if self.options.secure or (self.options.attach is not None and self.options.attach.secure):
+            extra["secure"] = True  # (only then: the metrics of a plain run are as they were)
         metrics = writer.close(complete, reason, extra)
         if complete and self.options.plots:
             from licm_swarm.supervisor import plots
@@ -611,7 +643,7 @@ def _bind_free_port(endpoint: str) -> str:
     proto, _, address = endpoint.partition("/")
     host, _, rest = address.rpartition(":")
     port, sep, tail = rest.partition("?")
-    if proto in ("tcp", "udp") and port == "0" and host:
+    if proto in ("tcp", "udp", "tls") and port == "0" and host:
         return f"{proto}/{host}:{free_port(host.strip('[]'))}" + (sep + tail if sep else "")
     return endpoint
 
