@@ -283,9 +283,10 @@ def tick_fate(shot: Shot, k: int, view: RunView) -> dict[str, str | None]:
 def status_fate(data: dict, view: RunView) -> dict[str, str | None]:
     kind = data["kind"]
     if kind == "done":
-        if data["ticks"] > view.k_max:
+        ticks = data.get("ticks", 0)  # the model's default: a done without ticks says 0
+        if ticks > view.k_max:
             return {"supervisor": "wrong_tick"}
-        if data["ticks"] < view.tick - 10:
+        if ticks < view.tick - 10:
             return {"supervisor": "old_tick"}
         raise Amb
     if kind == "error":
