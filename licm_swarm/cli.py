@@ -22,6 +22,10 @@ app = typer.Typer(
     help="LICM formation control: in-process engine and a multi-process emulator over Eclipse Zenoh.",
 )
 
+# --view [MODE] (licm_swarm.view): a flag that may take a value
+ViewOpt = Annotated[Optional[str], typer.Option(
+    "--view", metavar="[MODE]",
+    help="Live view (Rerun, the optional view extra): auto (native window, else web), native, web (prints the URL), rrd (save only).")]
 ShapeOpt = Annotated[
     Optional[str],
     typer.Option("--shape", help="triangle | square | hexagon (the paper's) or polygon | line | wedge | grid.", envvar="LICM_SHAPE"),
@@ -120,6 +124,7 @@ def sim(
     out: OutOpt = None,
     plots: PlotOpt = True,
     force: ForceOpt = False,
+    view: ViewOpt = None,
 ) -> None:
     """Run a scenario in the in-process engine (all agents vectorised in one process)."""
     from licm_swarm.supervisor.faults import describe
@@ -134,8 +139,13 @@ def sim(
         source = f"--config {config}" if config is not None else "the scenario"
         fail(f"sim: the in-process engine has an ideal channel and no processes, it cannot model {', '.join(unmodelled)}; "
              f"run it with: licm-swarm up {source}")
+    live = _live_view(scenario, view)
     _replace_out(out, force)
-    code = run_sim(scenario, out, plots)
+    try:
+        code = run_sim(scenario, out, plots, view=live)
+    finally:
+        if live is not None:
+            live.close()
     raise typer.Exit(code)
 
 
@@ -267,6 +277,7 @@ def up(
     )] = 0,
     wait_for_timeout: Annotated[float, typer.Option(
         "--wait-for-timeout", help="Seconds --wait-for waits (then the run is aborted).")] = 300.0,
+    view: ViewOpt = None,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
     from licm_swarm.supervisor.launch import UpOptions, run_up
@@ -282,7 +293,13 @@ def up(
     for line in feasibility.warnings(scenario):
         typer.echo(line, err=True)
     outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)
-    code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force, **outside))
+    live = _live_view(scenario, view)
+    try:
+        code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force,
+                                               view=live, **outside))
+    finally:
+        if live is not None:
+            live.close()
     raise typer.Exit(code)
 
 
@@ -612,6 +629,53 @@ def repair(run_dir: Annotated[Path, typer.Argument(help="A run directory whose s
     """Recompute metrics.json and trajectory.npz of a partial run from its streamed CSV and events."""
     _repair(run_dir)
 
+# -- watch / replay / export (licm_swarm.view) ----------------------------------------------------------
+def _live_view(scenario: Scenario, mode: str | None):
+    """``--view MODE``: the live viewer the run's loop hands its ticks to, or None; a mode that cannot
+    work here (unknown, or the optional extra missing) is one line and exit 2 before anything starts."""
+    if mode is None:
+        return None
+    from licm_swarm.view.live import LiveView, check_mode
+
+    problem = check_mode(mode)
+    if problem:
+        fail(problem)
+    return LiveView(scenario, mode, echo=lambda line: typer.echo(line, err=True))
+
+
+@app.command()
+def view(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory (finished or partial).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="The .rrd file (default RUN_DIR/run.rrd).")] = None,
+    open_: Annotated[str, typer.Option(
+        "--open", help="auto (native window with a display, else only the file), native, web (serve on 127.0.0.1, print the URL), none.")]
+    = "auto",
+) -> None:
+    """Replay a run in the Rerun viewer (scrub along the tick timeline); writes run.rrd next to the run's files."""
+    from licm_swarm.view import commands
+    from licm_swarm.view.server import ViewerError
+
+    try:
+        commands.view(run_dir, out, open_, echo=typer.echo)
+    except (commands.CommandError, ViewerError) as exc:
+        fail(str(exc))
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory (finished or partial).")],
+    format_: Annotated[str, typer.Option("--format", help="mcap (Foxglove), gif or mp4 (animation of the paths).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="The file to write (default RUN_DIR/run.FORMAT).")] = None,
+) -> None:
+    """Export a run: an MCAP file with Foxglove schemas, or an animation of the paths."""
+    from licm_swarm.view import commands
+
+    try:
+        commands.export(run_dir, format_, out, echo=typer.echo)
+    except commands.CommandError as exc:
+        fail(str(exc))
+# -- end of watch / replay / export -----------------------------------------------------------------------
+
 
 @app.command()
 def compose(
@@ -633,9 +697,20 @@ def compose(
     typer.echo(compose_yaml(scenario, shape, agents, None if config is None else str(config), set_, image, port, run_id), nl=False)
 
 
+def _view_flag_default(argv: list[str]) -> list[str]:
+    """``--view`` given without a mode (last, or followed by another option) means ``--view auto``."""
+    out = []
+    for k, arg in enumerate(argv):
+        out.append(arg)
+        if arg == "--view" and (k + 1 == len(argv) or argv[k + 1].startswith("-")):
+            out.append("auto")
+    return out
+
+
 def main() -> None:
     from typer.exceptions import TyperException
 
+    sys.argv[1:] = _view_flag_default(sys.argv[1:])
     try:
         code = app(standalone_mode=False)
     except TyperException as exc:  # usage errors: bad flag, bad value, missing argument

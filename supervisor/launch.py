@@ -88,6 +88,7 @@ class UpOptions:
     connect: tuple[str, ...] = ()  # up: the hub also connects here (e.g. an outside router)
     wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
     wait_for_timeout: float = 300.0
+    view: Any = None  # up --view: a licm_swarm.view.live.LiveView, handed every tick's telemetry (never waited for)
 
 
 @dataclass
@@ -167,6 +168,8 @@ class Supervisor:
     def _log(self, kind: str, tick: int, **fields: Any) -> None:
         if self.writer is not None:
             self.writer.event(kind, tick, **fields)
+        if self.options.view is not None:  # --view: freeze / resume mark agents frozen
+            self.options.view.event(kind, tick, fields)
 
     def _signal_agent(self, agent: int, sig: int) -> bool:
         child = self.agents.get(agent)
@@ -233,6 +236,8 @@ class Supervisor:
         n = self.form.n
         attach = self.options.attach is not None
         writer = None if attach else self._open_writer()
+        if self.options.view is not None and writer is not None:  # --view: the viewer, started with the run directory
+            self.options.view.start(self.run_dir)
         links = LinkStats(n)
         session = None
         reason = "interrupted"
@@ -297,6 +302,8 @@ class Supervisor:
             stop_children(self.children, session, self.keys)
             if session is not None:
                 session.close()
+            if self.options.view is not None:  # --view: the rest of the queue logged and run.rrd saved (the CLI stops the viewer)
+                self.options.view.drain()
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
@@ -339,6 +346,8 @@ class Supervisor:
                         self.first_tick_s = time.monotonic() - t_up
                     writer.record(tel.record)
                     links.add(tel)
+                    if self.options.view is not None:  # --view: the telemetry's bytes, logged by the viewer's thread
+                        self.options.view.submit_telemetry(tel)
                     self.last_telemetry = tel
                     for a in tel.late:
                         writer.event("late", tel.record.tick, agent=a)

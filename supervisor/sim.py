@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from licm_swarm import engine
 from licm_swarm.config import Scenario
@@ -10,13 +11,26 @@ from licm_swarm.outcome import exit_code, summary_line
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 
 
-def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print) -> int:
-    """Run to arrival or k_max; exit code 0 when it arrived, 1 when it did not (Ctrl-C gives 130)."""
+def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print, view: Any = None) -> int:
+    """Run to arrival or k_max; exit code 0 when it arrived, 1 when it did not (Ctrl-C gives 130).
+
+    ``view``: a :class:`licm_swarm.view.live.LiveView` (``--view``) that gets a copy of every tick."""
     run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
     writer = RunWriter(run_dir, scenario, mode="sim")
     writer.event("start", 0, n=scenario.n, engine="in-process")
+    on_tick = writer.record
+    if view is not None:  # --view hook: the viewer's thread logs a copy of each tick; the engine never waits for it
+        view.start(run_dir)
+
+        def on_tick(rec: engine.TickRecord) -> None:
+            writer.record(rec)
+            view.submit_record(rec)
     try:
-        result = engine.run(scenario, on_tick=writer.record)
+        try:
+            result = engine.run(scenario, on_tick=on_tick)
+        finally:
+            if view is not None:
+                view.drain()  # the rest of the queue logged, run.rrd saved (the CLI stops the viewer)
     except KeyboardInterrupt:
         metrics = writer.close(complete=False, reason="interrupted")
         echo(f"interrupted at tick {metrics['ticks']}; partial run in {run_dir}")
