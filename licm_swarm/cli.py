@@ -666,12 +666,13 @@ def export(
     run_dir: Annotated[Path, typer.Argument(help="A run directory (finished or partial).")],
     format_: Annotated[str, typer.Option("--format", help="mcap (Foxglove), gif or mp4 (animation of the paths).")],
     out: Annotated[Optional[Path], typer.Option("--out", help="The file to write (default RUN_DIR/run.FORMAT).")] = None,
+    frames: Annotated[int, typer.Option("--frames", help="gif / mp4: at most this many frames (long runs are subsampled).")] = 200,
 ) -> None:
     """Export a run: an MCAP file with Foxglove schemas, or an animation of the paths."""
     from licm_swarm.view import commands
 
     try:
-        commands.export(run_dir, format_, out, echo=typer.echo)
+        commands.export(run_dir, format_, out, echo=typer.echo, max_frames=frames)
     except commands.CommandError as exc:
         fail(str(exc))
 # -- end of watch / replay / export -----------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print
     run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
     writer = RunWriter(run_dir, scenario, mode="sim")
     writer.event("start", 0, n=scenario.n, engine="in-process")
-    on_tick = writer.record
+    on_tick: Callable[[engine.TickRecord], None] = writer.record
     if view is not None:  # --view hook: the viewer's thread logs a copy of each tick; the engine never waits for it
         view.start(run_dir)
 

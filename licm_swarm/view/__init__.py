@@ -6,7 +6,7 @@ animation needs only matplotlib.  :func:`require` says in one line what is missi
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 
 INSTALL_HINT = "pip install 'licm-swarm[view]'"
 
@@ -17,6 +17,11 @@ class ViewUnavailable(Exception):
 
 def require(*modules: str, what: str) -> None:
     """Raise :class:`ViewUnavailable` unless every module can be imported."""
-    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    missing = []
+    for m in modules:
+        try:
+            importlib.import_module(m)
+        except ImportError:
+            missing.append(m)
     if missing:
         raise ViewUnavailable(f"{what} needs {', '.join(missing)}, an optional extra: {INSTALL_HINT}")

@@ -43,8 +43,8 @@ def frame_rows(k: int, max_frames: int = MAX_FRAMES) -> list[int]:
     return rows
 
 
-def _rgb(c: tuple[int, ...]) -> tuple[float, ...]:
-    return tuple(v / 255 for v in c)
+def _rgb(c: tuple[int, ...]) -> tuple[float, float, float, float]:
+    return (c[0] / 255, c[1] / 255, c[2] / 255, (c[3] if len(c) > 3 else 255) / 255)
 
 
 def animate(data: RunData, out: Path, fmt: str, max_frames: int = MAX_FRAMES, fps: int = FPS, dpi: int = 80) -> int:
@@ -83,7 +83,7 @@ def animate(data: RunData, out: Path, fmt: str, max_frames: int = MAX_FRAMES, fp
         edges.set_segments(list(frames.graph_strips(q[r], ticks.alive[r], static.edges)))
         leader = int(ticks.leader[r])
         agents.set_offsets(q[r])
-        agents.set_facecolors(frames.agent_colors(ticks.alive[r], ticks.frozen[r], leader) / 255.0)
+        agents.set_facecolor([_rgb(tuple(c)) for c in frames.agent_colors(ticks.alive[r], ticks.frozen[r], leader).tolist()])
         sizes = np.full(n, 40.0)
         sizes[leader] = 90.0
         agents.set_sizes(sizes)

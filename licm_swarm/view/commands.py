@@ -34,10 +34,12 @@ def _check_out(out: Path) -> None:
         raise CommandError(f"--out {out}: {out.parent} does not exist")
 
 
-def export(run_dir: Path, fmt: str, out: Path | None, echo: Callable[[str], None] = print) -> Path:
-    """``export RUN_DIR --format mcap|gif|mp4 [--out FILE]``: the file written."""
+def export(run_dir: Path, fmt: str, out: Path | None, echo: Callable[[str], None] = print, max_frames: int = 200) -> Path:
+    """``export RUN_DIR --format mcap|gif|mp4 [--out FILE] [--frames N]``: the file written."""
     if fmt not in FORMATS:
         raise CommandError(f"--format {fmt}: use mcap, gif or mp4")
+    if not 1 <= max_frames <= 100_000:
+        raise CommandError(f"--frames {max_frames}: the most frames of the animation, >= 1")
     if fmt == "mcap":
         try:
             require("mcap", "mcap_protobuf", "foxglove_schemas_protobuf", what="export --format mcap")
@@ -55,7 +57,7 @@ def export(run_dir: Path, fmt: str, out: Path | None, echo: Callable[[str], None
         from licm_swarm.view.animate import NoEncoder, animate
 
         try:
-            count = animate(data, path, fmt)
+            count = animate(data, path, fmt, max_frames=max_frames)
         except NoEncoder as exc:
             raise CommandError(str(exc)) from None
         what = f"{count} frames of {len(data.ticks)} ticks"
