@@ -235,15 +235,16 @@ class LinkStats:
         delivered = grids("delivered", "u1", True)
         in_range = grids("in_range", "u1", True) != 0
         age = grids("age", "<i4", True)
-        sums = [grids("sent", "u1", True), grids("dropped", "u1", True), delivered, grids("late_delivered", "u1", True),
-                grids("uplink_gaps", "<i8", False), grids("late_broadcasts", "<i8", False)]
+        sent, dropped, late = grids("sent", "u1", True), grids("dropped", "u1", True), grids("late_delivered", "u1", True)
+        sums = [sent, dropped, delivered, late, grids("uplink_gaps", "<i8", False), grids("late_broadcasts", "<i8", False)]
         sums = [s.sum(axis=0, dtype=np.int64) for s in sums]
         # commit (as in RunWriter._write_batch: an interrupt finds the ticks either pending or folded)
         self._pending = []
         for total, add in zip((self._sent, self._dropped, self._delivered, self._late, self._uplink_gaps, self._uplink_late), sums):
             total += add
         self._ticks += [p[0] for p in pending]
-        self._log.append({"in_range": in_range, "delivered": delivered, "age": age})
+        # the per-tick sent / dropped / late grids are for the replay (links_ticks.npz, licm_swarm.view)
+        self._log.append({"in_range": in_range, "delivered": delivered, "age": age, "sent": sent, "dropped": dropped, "late": late})
 
     @property
     def sent(self) -> np.ndarray:
@@ -298,6 +299,16 @@ class LinkStats:
 
         return {"in_range": column("in_range", bool), "delivered": column("delivered", np.uint8), "age": column("age", np.int32)}
 
+    def tick_counts(self) -> dict[str, np.ndarray]:
+        """The per-tick counts ``sent``, ``dropped`` and ``late`` (K, N, N) uint8 (``links_ticks.npz``)."""
+        self._fold()
+        n = self.n
+        out = {}
+        for name in ("sent", "dropped", "late"):
+            grid = self._log.column(name)
+            out[name] = grid.astype(np.uint8, copy=False) if grid is not None else np.zeros((0, n, n), dtype=np.uint8)
+        return out
+
     @property
     def uplink_lost(self) -> np.ndarray:
         """Broadcasts that never reached the relay: sequence gaps, less those that came late."""
@@ -335,7 +346,8 @@ class LinkStats:
         return rows
 
     def write(self, run_dir: Path, in_flight: np.ndarray | None = None) -> None:
-        """``links.csv`` (per link totals) and ``links.npz`` (per-tick in-range, delivered and age grids)."""
+        """``links.csv`` (per link totals), ``links.npz`` (per-tick in-range, delivered and age grids) and
+        ``links_ticks.npz`` (per-tick sent, dropped and late grids)."""
         rows = self.per_link(in_flight)
         with open(run_dir / "links.csv", "w", newline="", encoding="utf-8") as f:
             w = csv.DictWriter(f, fieldnames=["sender", "receiver", "sent", "delivered", "late", "injected_loss", "incidental_loss",
@@ -349,6 +361,8 @@ class LinkStats:
             "uplink_lost": self.uplink_lost,
         }
         np.savez_compressed(run_dir / "links.npz", **arrays)
+        # the replay's (licm_swarm.view): what each link did at each tick, beside links.npz's in-range, delivered and age
+        np.savez_compressed(run_dir / "links_ticks.npz", tick=arrays["tick"], **self.tick_counts())
 
 
 def counts_by_reason(value: Any) -> dict[str, int]:

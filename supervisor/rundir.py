@@ -20,7 +20,7 @@ RUN_MARKERS = ("scenario.json", "metrics.json", "sweep.csv")
 RUN_FILES = (
     "scenario.json", "metrics.json", "trajectory.csv", "trajectory.npz", "events.jsonl", "links.csv", "links.npz",
     "processes.json", "sweep.csv",
-    "run.rrd", "run.mcap", "run.gif", "run.mp4",  # the view's (licm_swarm.view): --view, view, export
+    "links_ticks.npz", "run.rrd", "run.mcap", "run.gif", "run.mp4",  # the view's (licm_swarm.view): replay, --view, view, export
 )
 
 

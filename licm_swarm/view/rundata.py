@@ -93,17 +93,22 @@ def _fault_windows(static_faults: list[FaultWindow], events: list[dict[str, Any]
 
 
 def _links(run_dir: Path, traj: Trajectory, rho_com: float, mode: str) -> tuple[LinkTicks | None, str]:
-    path = run_dir / "links.npz"
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                tick = z["tick"]
-                if len(tick) == len(traj.tick) and np.array_equal(tick, traj.tick):
-                    opt = {k: z[k] for k in ("sent_ticks", "dropped_ticks", "late_ticks") if k in z.files}
-                    return LinkTicks(z["in_range"].astype(bool), z["delivered"], z["age"], opt.get("sent_ticks"),
-                                     opt.get("dropped_ticks"), opt.get("late_ticks")), "links.npz"
+    links: LinkTicks | None = None
+    try:
+        with np.load(run_dir / "links.npz") as z:
+            if np.array_equal(z["tick"], traj.tick):
+                links = LinkTicks(z["in_range"].astype(bool), z["delivered"], z["age"])
+    except (OSError, ValueError, KeyError):
+        links = None  # none (a partial run), or unreadable: as if none
+    if links is not None:
+        try:  # what each link did per tick (runs recorded before links_ticks.npz existed have only links.npz)
+            with np.load(run_dir / "links_ticks.npz") as c:
+                if np.array_equal(c["tick"], traj.tick):
+                    links.sent, links.dropped, links.late = c["sent"], c["dropped"], c["late"]
+                    return links, "links.npz, links_ticks.npz"
         except (OSError, ValueError, KeyError):
             pass
+        return links, "links.npz"
     if mode == "sim":
         return ideal_links(traj.q, traj.alive, rho_com), "ideal channel"
     # no per-tick record of the radio: who was in range, from the positions (nothing confirmed)

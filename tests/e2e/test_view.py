@@ -260,3 +260,11 @@ def test_up_view_leaves_lockstep_results_bit_identical_and_records_the_radio(up_
     assert red and 50 <= min(red) and max(red) < 160
     # the fault windows as lanes
     assert "/faults/0" in _rrd_entities(rrd)
+    # the replay of the run recorded without the view (links.npz, links_ticks.npz) draws the same radio
+    proc = cli(["view", str(plain), "--open", "none"], plain)
+    assert proc.returncode == 0 and "links_ticks.npz" in proc.stdout, proc.stdout + proc.stderr
+    for entity, component in (("/plots/network/injected_loss", "Scalars:scalars"), ("/plots/network/unaccounted", "Scalars:scalars"),
+                              ("/swarm/links", "LineStrips2D:colors"), ("/plots/network/lambda2", "Scalars:scalars")):
+        live_ticks, live = _rrd_column(rrd, entity, component)
+        replay_ticks, replay = _rrd_column(plain / "run.rrd", entity, component)
+        assert live_ticks.tolist() == replay_ticks.tolist() and live == replay, entity
