@@ -64,6 +64,10 @@ def log_static(rec: rr.RecordingStream, static: RunStatic) -> None:
     rec.log("plots/network/injected_loss", rr.SeriesLines(colors=[214, 39, 40], names="injected loss (total)"), static=True)
     rec.log("plots/network/unaccounted", rr.SeriesLines(colors=[127, 127, 127],
                                                         names="incidental loss + in flight (total)"), static=True)
+    links = [f"{i + 1}→{j + 1}" for i, j in frames.directed_edges(static.edges).tolist()]
+    if links:
+        rec.log("plots/links/injected", rr.SeriesLines(names=[f"injected {x}" for x in links]), static=True)
+        rec.log("plots/links/unaccounted", rr.SeriesLines(names=[f"unaccounted {x}" for x in links]), static=True)
     for f, w in enumerate(static.faults):
         rec.log(f"faults/{f}", rr.StateConfiguration(values=[w.label], labels=[w.label]), static=True)
 
@@ -120,7 +124,10 @@ class RerunLogger:
             self._strips("swarm/links", index, segs, cols, 0.02)
         hist = np.concatenate([self._history, ticks.q])
         off = len(self._history)
-        trail = [frames.trails(hist[max(0, off + r - self.trail_ticks + 1): off + r + 1]) for r in range(b)]
+        if off == 0:  # the first ticks: pad the history with the start so every trail has trail_ticks points
+            hist = np.concatenate([np.repeat(hist[:1], self.trail_ticks - 1, axis=0), hist])
+            off = self.trail_ticks - 1
+        trail = [frames.trails(hist[off + r - self.trail_ticks + 1: off + r + 1]) for r in range(b)]
         self._strips("swarm/trails", index, trail, [np.tile(np.array([31, 119, 180, 110], np.uint8), (n, 1)) for _ in trail], 0.01)
         self._history = hist[-self.trail_ticks:]
         tl = frames.timelines(static, ticks, self.state)
@@ -135,15 +142,20 @@ class RerunLogger:
         if tl.injected is not None and tl.unaccounted is not None:
             _scalar(rec, "plots/network/injected_loss", t, tl.injected)
             _scalar(rec, "plots/network/unaccounted", t, tl.unaccounted)
-        if tl.link_injected is not None and tl.link_unaccounted is not None:
-            for e, (i, j) in enumerate(frames.directed_edges(static.edges).tolist()):
-                _scalar(rec, f"plots/links/{i + 1}-{j + 1}/injected", t, tl.link_injected[:, e])
-                _scalar(rec, f"plots/links/{i + 1}-{j + 1}/unaccounted", t, tl.link_unaccounted[:, e])
+        if tl.link_injected is not None and tl.link_unaccounted is not None and tl.link_injected.shape[1]:
+            # one entity per figure, one series per directed graph link (a batch of scalars per tick)
+            e2 = tl.link_injected.shape[1]
+            for name, values in (("injected", tl.link_injected), ("unaccounted", tl.link_unaccounted)):
+                rec.send_columns(f"plots/links/{name}", indexes=index,
+                                 columns=rr.Scalars.columns(scalars=values.reshape(-1)).partition([e2] * b))
         self._fault_lanes(t)
 
     def _strips(self, path: str, index: list[Any], per_tick: list[np.ndarray], colors: list[np.ndarray], width: float) -> None:
-        strips = [s for tick_strips in per_tick for s in tick_strips]
+        # one (S, P, 2) array when every strip has P points: Rerun converts it at once, not strip by strip
         counts = [len(s) for s in per_tick]
+        strips: Any = np.concatenate(per_tick) if per_tick else np.zeros((0, 2, 2))
+        if not len(strips):
+            strips = []
         color = np.concatenate(colors) if colors else np.zeros((0, 4), np.uint8)
         self.rec.send_columns(path, indexes=index, columns=rr.LineStrips2D.columns(
             strips=strips, colors=color, radii=np.full(len(strips), width, dtype=np.float32)).partition(counts))
