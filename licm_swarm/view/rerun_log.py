@@ -36,7 +36,9 @@ def blueprint(static: RunStatic) -> rrb.Blueprint:
     plots = rrb.Vertical(
         rrb.TimeSeriesView(origin="plots/formation", name="formation error / leader distance"),
         rrb.TimeSeriesView(origin="plots/clearance", name="clearances"),
-        rrb.TimeSeriesView(origin="plots/network", name="network: loss, late commands, λ₂"),
+        rrb.Tabs(rrb.TimeSeriesView(origin="plots/loss", name="loss: injected vs incidental (total)"),
+                 rrb.TimeSeriesView(origin="plots/links", name="loss per graph link")),
+        rrb.TimeSeriesView(origin="plots/network", name="network: λ₂ of the delivered graph, late commands"),
     )
     bottom = rrb.Horizontal(rrb.StateTimelineView(origin="faults", name="fault windows"), rrb.TextLogView(origin="events", name="events"))
     return rrb.Blueprint(
@@ -61,8 +63,8 @@ def log_static(rec: rr.RecordingStream, static: RunStatic) -> None:
     rec.log("plots/clearance/agent", rr.SeriesLines(colors=[31, 119, 180], names="nearest other agent"), static=True)
     rec.log("plots/network/lambda2", rr.SeriesLines(colors=[148, 103, 189], names="λ₂ delivered graph"), static=True)
     rec.log("plots/network/late_commands", rr.SeriesLines(colors=[255, 127, 14], names="late commands (total)"), static=True)
-    rec.log("plots/network/injected_loss", rr.SeriesLines(colors=[214, 39, 40], names="injected loss (total)"), static=True)
-    rec.log("plots/network/unaccounted", rr.SeriesLines(colors=[127, 127, 127],
+    rec.log("plots/loss/injected", rr.SeriesLines(colors=[214, 39, 40], names="injected loss (total)"), static=True)
+    rec.log("plots/loss/unaccounted", rr.SeriesLines(colors=[127, 127, 127],
                                                         names="incidental loss + in flight (total)"), static=True)
     links = [f"{i + 1}→{j + 1}" for i, j in frames.directed_edges(static.edges).tolist()]
     if links:
@@ -140,8 +142,8 @@ class RerunLogger:
         _scalar(rec, "plots/network/lambda2", t, tl.lambda2)
         _scalar(rec, "plots/network/late_commands", t, tl.late_cmds)
         if tl.injected is not None and tl.unaccounted is not None:
-            _scalar(rec, "plots/network/injected_loss", t, tl.injected)
-            _scalar(rec, "plots/network/unaccounted", t, tl.unaccounted)
+            _scalar(rec, "plots/loss/injected", t, tl.injected)
+            _scalar(rec, "plots/loss/unaccounted", t, tl.unaccounted)
         if tl.link_injected is not None and tl.link_unaccounted is not None and tl.link_injected.shape[1]:
             # one entity per figure, one series per directed graph link (a batch of scalars per tick)
             e2 = tl.link_injected.shape[1]

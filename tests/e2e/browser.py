@@ -4,6 +4,7 @@ JSON messages ending in NUL on fds 3 and 4), so no websocket client and no port 
 from __future__ import annotations
 
 import base64
+import fcntl
 import json
 import os
 import select
@@ -24,6 +25,14 @@ def chromium() -> str | None:
     return None
 
 
+def _above(fd: int, low: int = 10) -> int:
+    """``fd`` moved to a number >= ``low``, so that neither end of a pipe already is fd 3 or 4 (a dup2
+    onto itself would leave it close-on-exec)."""
+    moved = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, low)
+    os.close(fd)
+    return moved
+
+
 class Browser:
     """``with Browser() as b: b.open(url); png = b.screenshot()``; the browser's process group dies at exit."""
 
@@ -31,10 +40,10 @@ class Browser:
         exe = chromium()
         if exe is None:
             raise RuntimeError("no chromium")
-        to_child_r, self._to_child = os.pipe()
-        self._from_child, from_child_w = os.pipe()
+        to_child_r, self._to_child = (_above(fd) for fd in os.pipe())
+        self._from_child, from_child_w = (_above(fd) for fd in os.pipe())
 
-        def fds() -> None:  # the protocol's fds in the child: 3 reads commands, 4 writes answers
+        def fds() -> None:  # the protocol's fds in the child: 3 reads commands, 4 writes answers (dup2: inheritable)
             os.dup2(to_child_r, 3)
             os.dup2(from_child_w, 4)
 

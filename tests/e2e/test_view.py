@@ -252,7 +252,7 @@ def test_up_view_leaves_lockstep_results_bit_identical_and_records_the_radio(up_
     assert ticks.tolist() == z["tick"].tolist()
     assert np.array_equal(np.array(positions, dtype=np.float32), z["q"].astype(np.float32))
     # the live view had the per-tick drops: its injected-loss total ends at the run's injected loss
-    _, injected = _rrd_column(rrd, "/plots/network/injected_loss", "Scalars:scalars")
+    _, injected = _rrd_column(rrd, "/plots/loss/injected", "Scalars:scalars")
     assert injected[-1][0] == m2["injected_loss"] > 0
     # red (dropped) link halves are drawn inside the loss window only
     ticks, colors = _rrd_column(rrd, "/swarm/links", "LineStrips2D:colors")
@@ -263,7 +263,7 @@ def test_up_view_leaves_lockstep_results_bit_identical_and_records_the_radio(up_
     # the replay of the run recorded without the view (links.npz, links_ticks.npz) draws the same radio
     proc = cli(["view", str(plain), "--open", "none"], plain)
     assert proc.returncode == 0 and "links_ticks.npz" in proc.stdout, proc.stdout + proc.stderr
-    for entity, component in (("/plots/network/injected_loss", "Scalars:scalars"), ("/plots/network/unaccounted", "Scalars:scalars"),
+    for entity, component in (("/plots/loss/injected", "Scalars:scalars"), ("/plots/loss/unaccounted", "Scalars:scalars"),
                               ("/swarm/links", "LineStrips2D:colors"), ("/plots/network/lambda2", "Scalars:scalars")):
         live_ticks, live = _rrd_column(rrd, entity, component)
         replay_ticks, replay = _rrd_column(plain / "run.rrd", entity, component)
