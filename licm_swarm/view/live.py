@@ -17,6 +17,7 @@ from __future__ import annotations
 import queue
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from licm_swarm.view.frames import LinkTicks, RunStatic, SwarmTicks, ideal_links
 
 MODES = ("auto", "native", "web", "rrd")
 BATCH_MAX = 256
+BATCH_SECONDS = 0.1  # the live view lags the run by about this much
 _STOP = object()
 
 
@@ -150,6 +152,9 @@ class LiveView:
             stop = False
             while not stop:
                 items = [self._queue.get()]
+                # gather ticks for a moment: a batch costs about as much as a tick, so batches of one
+                # tick would take the interpreter from the run's loop on every tick
+                time.sleep(BATCH_SECONDS)
                 while len(items) < BATCH_MAX:
                     try:
                         items.append(self._queue.get_nowait())
