@@ -80,11 +80,9 @@ class LiveView:
     def start(self, run_dir: Path) -> None:
         """Open the recording (and the viewer); if the viewer cannot start, say so in one line and
         run without it (the run itself never depends on the view)."""
-        from licm_swarm.view.server import ViewerError
-
         try:
             self._start(run_dir)
-        except ViewerError as exc:
+        except Exception as exc:  # ViewerError, or the recording's file: the run must not depend on its view
             self.echo(f"licm-swarm: --view: {exc}; the run goes on without the live view")
             self.close(hold=False)
 
