@@ -217,6 +217,23 @@ def lambda2(connected: np.ndarray, alive: np.ndarray) -> float:
     return max(float(values[1]), 0.0)
 
 
+def lambda2_batch(connected: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """(B,) :func:`lambda2` of B ticks with one batched eigenvalue call: a dead agent's row is a
+    decoupled diagonal entry far above every live eigenvalue, so it never is among the two smallest."""
+    b, n = alive.shape
+    if n < 2:
+        return np.zeros(b)
+    both = alive[:, :, None] & alive[:, None, :]
+    w = ((connected | connected.transpose(0, 2, 1)) & both).astype(float)
+    w[:, np.arange(n), np.arange(n)] = 0.0
+    lap = -w
+    far = 1e6 * (n + 1)
+    lap[:, np.arange(n), np.arange(n)] = w.sum(axis=2) + np.where(alive, 0.0, far)
+    values = np.linalg.eigvalsh(lap)
+    out = np.maximum(values[:, 1], 0.0)
+    return np.where(alive.sum(axis=1) >= 2, out, 0.0)
+
+
 def clearances(q: np.ndarray, alive: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(B,) nearest live agent to an obstacle, and nearest pair of live agents (NaN where none)."""
     b, n = alive.shape
@@ -275,8 +292,7 @@ def timelines(static: RunStatic, ticks: SwarmTicks, state: TimelineState) -> Tim
     lam = np.zeros(len(ticks))
     injected = unaccounted = link_inj = link_un = None
     if links is not None:
-        for r in range(len(ticks)):
-            lam[r] = lambda2(links.delivered[r] > 0, ticks.alive[r])
+        lam = lambda2_batch(links.delivered > 0, ticks.alive)
         if links.sent is not None and links.dropped is not None:
             late = links.late if links.late is not None else np.zeros_like(links.sent)
             cum = [np.cumsum(a.astype(np.int64), axis=0) + base[None] for a, base in

@@ -24,6 +24,18 @@ def test_lambda2_of_known_graphs():
     assert frames.lambda2(complete, np.array([True, False, False, False])) == 0.0
 
 
+def test_lambda2_batch_is_lambda2_tick_by_tick():
+    rng = np.random.default_rng(7)
+    connected = rng.random((30, 7, 7)) < 0.3
+    alive = rng.random((30, 7)) < 0.8
+    alive[0] = False
+    alive[1] = [True] + [False] * 6
+    got = frames.lambda2_batch(connected, alive)
+    want = [frames.lambda2(connected[r], alive[r]) for r in range(30)]
+    assert np.allclose(got, want, atol=1e-9)
+    assert (got > 1e-9).any() and (got < 1e-9).any()
+
+
 def test_link_state_puts_dropped_over_late_over_delivered():
     delivered = np.array([[0, 1, 1, 1], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], dtype=np.uint8)
     late = np.array([[0, 0, 1, 1], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], dtype=np.uint8)
