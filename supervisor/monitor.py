@@ -362,7 +362,8 @@ class LinkStats:
         }
         np.savez_compressed(run_dir / "links.npz", **arrays)
         # the replay's (licm_swarm.view): what each link did at each tick, beside links.npz's in-range, delivered and age
-        np.savez_compressed(run_dir / "links_ticks.npz", tick=arrays["tick"], **self.tick_counts())
+        counts: dict[str, Any] = {"tick": arrays["tick"], **self.tick_counts()}
+        np.savez_compressed(run_dir / "links_ticks.npz", **counts)
 
 
 def counts_by_reason(value: Any) -> dict[str, int]:
