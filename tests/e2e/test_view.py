@@ -151,9 +151,24 @@ def test_export_gif_has_one_frame_per_sampled_tick(sim_run, tmp_path):
     assert (np.abs(last.astype(int) - [214, 39, 40]).sum(axis=2) < 40).any()  # the leader's red is drawn
 
 
+def test_mp4_has_one_frame_per_sampled_tick(sim_run, tmp_path):
+    if not (shutil.which("ffmpeg") and shutil.which("ffprobe")):
+        pytest.skip("no ffmpeg here (see test_mp4_without_ffmpeg_is_one_line)")
+    from licm_swarm.view.animate import frame_rows
+
+    out = tmp_path / "paths.mp4"
+    proc = cli(["export", str(sim_run), "--format", "mp4", "--out", str(out), "--frames", "20"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    probe = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries",
+                            "stream=nb_read_frames,codec_name", "-of", "json", str(out)], capture_output=True, text=True, timeout=60)
+    stream = json.loads(probe.stdout)["streams"][0]
+    k = len(_npz(sim_run / "trajectory.npz")["tick"])
+    assert stream["codec_name"] == "h264" and int(stream["nb_read_frames"]) == len(frame_rows(k, 20))
+
+
 def test_mp4_without_ffmpeg_is_one_line(sim_run, tmp_path):
     if shutil.which("ffmpeg"):
-        pytest.skip("ffmpeg is installed here: the mp4 is written")
+        pytest.skip("ffmpeg is installed here: the mp4 is written (test_mp4_has_one_frame_per_sampled_tick)")
     proc = cli(["export", str(sim_run), "--format", "mp4", "--out", str(tmp_path / "a.mp4")], tmp_path)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "ffmpeg" in proc.stderr and "Traceback" not in proc.stderr
