@@ -283,3 +283,29 @@ def test_up_view_leaves_lockstep_results_bit_identical_and_records_the_radio(up_
         live_ticks, live = _rrd_column(rrd, entity, component)
         replay_ticks, replay = _rrd_column(plain / "run.rrd", entity, component)
         assert live_ticks.tolist() == replay_ticks.tolist() and live == replay, entity
+
+
+def test_a_frozen_agent_is_drawn_frozen_live_and_in_the_replay(tmp_path):
+    """``--freeze 2@100:0.5s`` on the realtime clock (lockstep would hold the clock while it is
+    frozen): agent 2 cyan from tick 100 until it resumes, in the live view (the supervisor's freeze /
+    resume events) and in the replay (the same events from events.jsonl)."""
+    out = tmp_path / "frozen"
+    proc = cli(["up", "--shape", "triangle", "--clock", "realtime", "--rate", "100", "--freeze", "2@100:0.5s", "--out", str(out),
+                "--quiet", "--no-plots", "--view", "rrd"], tmp_path, timeout=240)
+    assert proc.returncode in (0, 1), proc.stderr
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    frozen_at = next(e["tick"] for e in events if e["kind"] == "freeze")
+    resumed_at = next(e["tick"] for e in events if e["kind"] == "resume")
+    cyan = 0x17BECF
+
+    def frozen_ticks(rrd: Path) -> list[int]:
+        ticks, colors = _rrd_column(rrd, "/swarm/agents", "Points2D:colors")
+        return [t for t, c in zip(ticks.tolist(), colors) if (c[1] >> 8) == cyan]  # agent 2 is the second point
+
+    live = frozen_ticks(out / "run.rrd")
+    assert cli(["view", str(out), "--open", "none"], tmp_path).returncode == 0
+    replay = frozen_ticks(out / "run.rrd")
+    assert resumed_at > frozen_at + 1
+    assert replay == list(range(frozen_at, resumed_at))
+    # the live view marks it from the tick it handles after the event (the supervisor logs it between two telemetry messages)
+    assert live and frozen_at <= min(live) <= frozen_at + 2 and resumed_at - 3 <= max(live) <= resumed_at
