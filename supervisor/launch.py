@@ -106,6 +106,7 @@ class UpOptions:
     launch: str = "fork"  # fork: through the pre-imported launcher; exec: a fresh `python -m` per role
     secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
     secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
+    view: Any = None  # up --view: a licm_swarm.view.live.LiveView, handed every tick's telemetry (never waited for)
 
 
 @dataclass
@@ -198,6 +199,8 @@ class Supervisor:
     def _log(self, kind: str, tick: int, **fields: Any) -> None:
         if self.writer is not None:
             self.writer.event(kind, tick, **fields)
+        if self.options.view is not None:  # --view: freeze / resume mark agents frozen
+            self.options.view.event(kind, tick, fields)
 
     def _signal_agent(self, agent: int, sig: int) -> bool:
         child = self.agents.get(agent)
@@ -285,6 +288,8 @@ class Supervisor:
         n = self.form.n
         attach = self.options.attach is not None
         writer = None if attach else self._open_writer()
+        if self.options.view is not None and writer is not None:  # --view: the viewer, started with the run directory
+            self.options.view.start(self.run_dir)
         links = LinkStats(n)
         session = None
         reason = "interrupted"
@@ -359,6 +364,8 @@ class Supervisor:
                 session.close()
             if self.fresh_secure is not None:  # no one needs them any more: no private key stays in the run directory
                 secure.drop_secrets(self.fresh_secure)
+            if self.options.view is not None:  # --view: the rest of the queue logged and run.rrd saved (the CLI stops the viewer)
+                self.options.view.drain()
         try:
             if writer is None:  # supervise: the run never started, so there is no run to record
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
@@ -401,6 +408,8 @@ class Supervisor:
                         self.first_tick_s = time.monotonic() - t_up
                     writer.record(tel.record)
                     links.add(tel)
+                    if self.options.view is not None:  # --view: the telemetry's bytes, logged by the viewer's thread
+                        self.options.view.submit_telemetry(tel)
                     self.last_telemetry = tel
                     for a in tel.late:
                         writer.event("late", tel.record.tick, agent=a)
