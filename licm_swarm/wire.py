@@ -505,9 +505,8 @@ def _head(data: Any, fields: frozenset[str], kind: str) -> tuple[int, int]:
     agent id and a tick; returns (id, k)."""
     if type(data) is not dict:
         raise Reject("schema", "not a map")
-    for key in data:
-        if key not in fields:
-            raise _Bad
+    if not fields.issuperset(data):  # a key that is no field (one set operation in C, not a loop)
+        raise _Bad
     v = data.get("v", SCHEMA_VERSION)
     if not (type(v) in (int, float, bool) and v == SCHEMA_VERSION):  # pydantic's Literal[1] is lax here
         raise _Bad
@@ -528,12 +527,22 @@ def decode_rx(payload: bytes, agent_from_key: int | None = None) -> RxView:
         msg_id, k = _head(data, _RX_FIELDS, "rx")
         q = _vec2(data["q"])
         obs = [_vec2(o) for o in _list(data.get("obs", []), _MAX_OBS)]
-        poses = []
+        poses: list[tuple[int, int, int, float, float]] = []
+        append = poses.append
+        # the checks of _int and _finite written out per row: a row per delivery, up to N - 1 per rx,
+        # and five function calls a row cost more than the rest of the decoding
         for row in _list(data.get("poses", []), _MAX_POSES):
             if type(row) is not list or len(row) != 5:
                 raise _Bad
-            poses.append((_int(row[0], 1, _AGENT_MAX), _int(row[1], 0, _TICK_MAX), _int(row[2], 0, _COUNT_MAX),
-                          _finite(row[3]), _finite(row[4])))
+            sender, tick, seq, x, y = row
+            if not (type(sender) is int and 1 <= sender <= _AGENT_MAX and type(tick) is int and 0 <= tick <= _TICK_MAX
+                    and type(seq) is int and 0 <= seq <= _COUNT_MAX):
+                raise _Bad
+            if not (type(x) is float and x - x == 0.0):  # inf - inf and nan - nan are nan
+                x = _finite(x)
+            if not (type(y) is float and y - y == 0.0):
+                y = _finite(y)
+            append((sender, tick, seq, x, y))
     except (_Bad, KeyError):
         raise Reject("schema", "rx") from None
     _own(msg_id, agent_from_key)

@@ -83,8 +83,9 @@ class Channel:
         """
         in_range = in_range_matrix(q_true, alive, rho_com)
         sent = np.zeros((self.n, self.n), dtype=bool)
-        for b in broadcasts:
-            sent[b.sender] = in_range[b.sender]
+        if broadcasts:  # the rows of the senders heard, in one assignment
+            rows = [b.sender for b in broadcasts]
+            sent[rows] = in_range[rows]
         if loss.any():
             draws = np.ones((self.n, self.n))
             draws[sent] = self.rng.random(int(sent.sum()))  # row-major: sender, then receiver

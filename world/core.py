@@ -69,7 +69,7 @@ class OpenTick:
     tick: int
     leader: int
     alive: np.ndarray
-    live: set[Any]  # agent ids (1-based, numpy integers) asked this tick
+    live: set[int]  # agent ids (1-based) asked this tick
     uplink_gaps: np.ndarray
     result: TransmitResult
     due: dict[int, list[Broadcast]]
@@ -135,8 +135,10 @@ class WorldCore:
         self.ever_alive = np.zeros(n, dtype=bool)
         self.missed = np.zeros(n, dtype=np.int64)  # consecutive ticks without a command
         self.srm_active = np.zeros(n, dtype=bool)
-        self.seq_seen = np.zeros(n, dtype=np.int64)  # last relayed broadcast seq per sender
-        self.seq_tick = np.full(n, -1, dtype=np.int64)  # tick of the last relayed broadcast per sender
+        # per sender: the seq and the tick of its last relayed broadcast - plain lists of ints, read and
+        # written one element per broadcast (a numpy scalar access costs several times a list's)
+        self.seq_seen: list[int] = [0] * n
+        self.seq_tick: list[int] = [-1] * n
         self.channel = Channel(n, scenario.seed)
         self.agent_rejects: list[dict[str, int]] = [{} for _ in range(n)]  # by reason, as each agent's last command said
         self.clipped = 0  # applied commands that differ from the command sent (saturated to v_max, NaN -> 0)
@@ -260,24 +262,26 @@ class WorldCore:
         or replayed one) or jumps further than the ticks since the sender's last broadcast allow
         (plus ``SEQ_SLACK``) is not relayed (``bad_seq``): one message must not hide a sender's
         real gaps, nor make up billions.  Returns the gaps and the broadcasts to relay."""
-        gaps = np.zeros(self.form.n, dtype=np.int64)
+        gaps = [0] * self.form.n
+        seq_seen, seq_tick = self.seq_seen, self.seq_tick
         kept = []
         for b in broadcasts:
             s = b.sender
-            jump = b.seq - int(self.seq_seen[s])
-            if not 1 <= jump <= b.tick - int(self.seq_tick[s]) + self.SEQ_SLACK:
+            jump = b.seq - seq_seen[s]
+            if not 1 <= jump <= b.tick - seq_tick[s] + self.SEQ_SLACK:
                 self._reject("bad_seq")
                 continue
             gaps[s] = jump - 1
-            self.seq_seen[s], self.seq_tick[s] = b.seq, b.tick
+            seq_seen[s], seq_tick[s] = b.seq, b.tick
             kept.append(b)
-        return gaps, kept
+        return np.array(gaps, dtype=np.int64), kept
 
     def relay(self, tick: int, broadcasts: list[Broadcast], alive: np.ndarray
               ) -> tuple[np.ndarray, TransmitResult, dict[int, list[Broadcast]]]:
         """The radio: the tick-k broadcasts of live senders reach whoever is in range now, through
         loss and delay.  Returns the senders' sequence gaps, the per-link result and what is due."""
-        uplink_gaps, broadcasts = self.sequence_gaps([b for b in broadcasts if alive[b.sender]])
+        live = alive.tolist()  # indexed per broadcast: list indexing, not numpy scalars
+        uplink_gaps, broadcasts = self.sequence_gaps([b for b in broadcasts if live[b.sender]])
         loss, delay = self.conditions.at(tick)
         for event, index in self.conditions.changes(tick):
             self._status(event, index=index, tick=tick, wall=time.time())
@@ -312,14 +316,15 @@ class WorldCore:
         """Take the commands in (zero-order hold for the missing ones, see :meth:`hold_missing`);
         returns who triggered SRM.  Only what the next tick needs: the rest waits for the telemetry."""
         triggered = np.zeros(self.form.n, dtype=bool)
-        for a, m in cmds.items():
-            i = a - 1
-            if not alive[i]:
-                continue
-            self.u_hold[i] = m.u
-            self.srm_active[i] = m.srm
-            triggered[i] = m.trig
-            self.agent_rejects[i] = m.rej
+        live = alive.tolist()
+        rows = [a - 1 for a in cmds if live[a - 1]]
+        if rows:  # one numpy assignment per field for all the commands (per-row assignments cost ~1 us each)
+            taken = [cmds[i + 1] for i in rows]
+            self.u_hold[rows] = [m.u for m in taken]
+            self.srm_active[rows] = [m.srm for m in taken]
+            triggered[rows] = [m.trig for m in taken]
+            for i, m in zip(rows, taken):
+                self.agent_rejects[i] = m.rej
         return triggered
 
     def confirmations(self, tick: int, cmds: dict, alive: np.ndarray, given: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -374,7 +379,7 @@ class WorldCore:
         if leader is None:
             self.end_reason = "leader lost: no live leader and failover is off" if self.ever_alive.any() else "no live agents"
             return None
-        live = {i + 1 for i in np.flatnonzero(alive)}
+        live = {i + 1 for i in np.flatnonzero(alive).tolist()}
         uplink_gaps, result, due = self.relay(self.tick, self.broadcasts, alive)
         self.open = OpenTick(self.tick, leader, alive, live, uplink_gaps, result, due, time.monotonic() if t0 is None else t0)
         return self.open
@@ -416,7 +421,9 @@ class WorldCore:
         self.pending = TickDone(tick, leader, self.q, u, alive, self.srm_active.copy(), triggered, opened.result, cmds,
                                 opened.given, missing, time.monotonic() - opened.t0, opened.uplink_gaps, late_delivered,
                                 late_broadcasts, applied)
-        self.q = physics.step(self.q, u, lim.dt, lim.v_max, alive)
+        # physics.step(q, u, dt, v_max, alive) is q + dt * (saturated u where alive, else 0): exactly
+        # `applied`, so the saturation is not computed twice (the same operations, the same numbers)
+        self.q = self.q + lim.dt * applied
         # each command carried its agent's broadcast for the next tick
         self.broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items())
                            if m.next is not None]
