@@ -14,6 +14,7 @@ to it), at a third of the cost - they run once per agent per tick.
 from __future__ import annotations
 
 import re
+import threading
 from typing import Annotated, Any, Literal, NamedTuple
 
 import msgpack
@@ -247,9 +248,18 @@ def encode(msg: _Msg) -> bytes:
     return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
 
 
+_packers = threading.local()  # a Packer per thread (a Packer is not thread-safe; several Zenoh threads encode)
+
+
 def encode_raw(data: dict[str, Any]) -> bytes:
-    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path)."""
-    return msgpack.packb(data, use_bin_type=True)
+    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path).
+    With this thread's own Packer: ``msgpack.packb`` builds a Packer per call, a quarter of the cost
+    of packing a small message."""
+    try:
+        packer = _packers.packer
+    except AttributeError:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(data)
 
 
 # typed encoders: the one place a message is built (the pydantic models above are their schema;

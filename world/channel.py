@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import operator
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,11 +30,13 @@ class Broadcast:
     tick: int
     seq: int
     q: tuple[float, float]
+    # made once, when the relay gets the broadcast, for every rx that carries it (up to N - 1 per tick)
+    wire_row: list = field(init=False, repr=False, compare=False)  # [sender id (1-based), tick, seq, x, y], as an rx lists it
+    link: tuple[int, int] = field(init=False, repr=False, compare=False)  # (sender, tick): what a receipt confirms
 
-    @property
-    def wire_row(self) -> list:
-        """As an rx message lists it: [sender id (1-based), tick, seq, x, y]."""
-        return [self.sender + 1, self.tick, self.seq, self.q[0], self.q[1]]
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "wire_row", [self.sender + 1, self.tick, self.seq, self.q[0], self.q[1]])
+        object.__setattr__(self, "link", (self.sender, self.tick))
 
 
 @dataclass(frozen=True)
@@ -59,12 +61,17 @@ _BY_SENDER_TICK = operator.attrgetter("sender", "tick")
 
 
 class Channel:
-    """Holds broadcasts in flight; :meth:`transmit` schedules, :meth:`due` delivers."""
+    """Holds broadcasts in flight; :meth:`transmit` schedules, :meth:`due` delivers.
+
+    What is in flight is kept per due tick as batches, one per (transmit call, delay): the number of
+    deliveries per receiver (N ints) and the broadcasts, receiver by receiver, by sender within a
+    receiver - built with numpy and list slices, not one Python tuple per delivery (thousands per
+    tick with a hundred agents)."""
 
     def __init__(self, n: int, seed: int) -> None:
         self.n = n
         self.rng = np.random.default_rng([seed, 0x5A1D])
-        self._pending: dict[int, list[tuple[int, Broadcast]]] = defaultdict(list)
+        self._pending: dict[int, list[tuple[list[int], list[Broadcast]]]] = defaultdict(list)
 
     def transmit(
         self,
@@ -84,8 +91,8 @@ class Channel:
         in_range = in_range_matrix(q_true, alive, rho_com)
         sent = np.zeros((self.n, self.n), dtype=bool)
         if broadcasts:  # the rows of the senders heard, in one assignment
-            rows = [b.sender for b in broadcasts]
-            sent[rows] = in_range[rows]
+            heard = [b.sender for b in broadcasts]
+            sent[heard] = in_range[heard]
         if loss.any():
             draws = np.ones((self.n, self.n))
             draws[sent] = self.rng.random(int(sent.sum()))  # row-major: sender, then receiver
@@ -94,34 +101,59 @@ class Channel:
             dropped = np.zeros_like(sent)
         passed = sent & ~dropped
         by_sender = {b.sender: b for b in broadcasts}
-        senders, receivers = np.nonzero(passed)
-        due_at = (tick + delay[senders, receivers]).tolist()
-        pending = self._pending
-        for s, r, at in zip(senders.tolist(), receivers.tolist(), due_at):
-            pending[at].append((r, by_sender[s]))
+        receivers, senders = np.nonzero(passed.T)  # receiver by receiver, senders ascending within each
+        if len(senders):
+            items = [by_sender[s] for s in senders.tolist()]
+            after = delay[senders, receivers]
+            if after.min() == after.max():  # one due tick for all (no jitter, a uniform delay): the usual case
+                self._pending[tick + int(after[0])].append((np.bincount(receivers, minlength=self.n).tolist(), items))
+            else:
+                for d in np.unique(after).tolist():
+                    rows = np.flatnonzero(after == d)
+                    self._pending[tick + d].append((np.bincount(receivers[rows], minlength=self.n).tolist(),
+                                                    [items[j] for j in rows.tolist()]))
         return TransmitResult(in_range, sent, dropped, passed)
 
     def due(self, tick: int) -> dict[int, list[Broadcast]]:
         """Broadcasts to deliver with the rx messages of ``tick``: receiver -> list sorted by sender."""
-        out: dict[int, list[Broadcast]] = defaultdict(list)
-        for receiver, b in self._pending.pop(tick, []):
-            out[receiver].append(b)
-        for items in out.values():
-            items.sort(key=_BY_SENDER_TICK)
+        batches = self._pending.pop(tick, [])
+        out: dict[int, list[Broadcast]] = {}
+        for counts, items in batches:
+            start = 0
+            for receiver, count in enumerate(counts):
+                if count:
+                    end = start + count
+                    if receiver in out:
+                        out[receiver] += items[start:end]
+                    else:
+                        out[receiver] = items[start:end]
+                    start = end
+        if len(batches) > 1:  # broadcasts of several ticks (delays): in sender, then tick order
+            for got in out.values():
+                got.sort(key=_BY_SENDER_TICK)
         return out
 
     def in_flight(self) -> np.ndarray:
         """(N, N) count of broadcasts scheduled but not yet delivered, per directed link."""
         counts = np.zeros((self.n, self.n), dtype=np.int64)
-        for items in self._pending.values():
-            for receiver, b in items:
-                counts[b.sender, receiver] += 1
+        for batches in self._pending.values():
+            for per_receiver, items in batches:
+                start = 0
+                for receiver, count in enumerate(per_receiver):
+                    for b in items[start:start + count]:
+                        counts[b.sender, receiver] += 1
+                    start += count
         return counts
 
     def discard_to(self, receiver: int) -> None:
         """Forget everything in flight to a receiver that died."""
-        for key in list(self._pending):
-            self._pending[key] = [(r, b) for r, b in self._pending[key] if r != receiver]
+        for batches in self._pending.values():
+            for index, (per_receiver, items) in enumerate(batches):
+                if per_receiver[receiver]:
+                    start = sum(per_receiver[:receiver])
+                    kept = per_receiver.copy()
+                    kept[receiver] = 0
+                    batches[index] = (kept, items[:start] + items[start + per_receiver[receiver]:])
 
 
 def _link_mask(n: int, links: list[tuple[int, int]] | None) -> np.ndarray:

@@ -88,19 +88,24 @@ def receipt(given: tuple, refused: list[int], receiver: int, senders: list, rece
             ticks.append(sent_tick)
 
 
-def link_grids(n: int, tick: int, senders: list, receivers: list, ticks: list) -> tuple[np.ndarray, np.ndarray]:
+def link_grids(n: int, tick: int, receipts: list[tuple[int, tuple, list[int]]]) -> tuple[np.ndarray, np.ndarray]:
     """(N, N) delivered counts (saturating at 255) and the age (``tick`` - sent tick) of the newest
-    delivery, -1 where none.  Plain Python into flat buffers: a few hundred entries per tick, where
-    numpy's ``ufunc.at`` costs more to set up than the loop."""
+    delivery, -1 where none, from ``receipts``: (receiver, the (sender, sent tick) rows its rx
+    carried, the rows it refused).  Plain Python into flat buffers, in one pass over the rows: a few
+    hundred to a few thousand per tick, where numpy's ``ufunc.at`` costs more to set up than the loop."""
     count = bytearray(n * n)
     age = array("i", [-1]) * (n * n)
-    for s, r, t in zip(senders, receivers, ticks):
-        link = s * n + r
-        if count[link] < 255:
-            count[link] += 1
-        a = tick - t
-        if age[link] < 0 or a < age[link]:
-            age[link] = a
+    for receiver, given, refused in receipts:
+        skip = set(refused) if refused else ()
+        for row, (sender, sent_tick) in enumerate(given):
+            if skip and row in skip:
+                continue
+            link = sender * n + receiver
+            if count[link] < 255:
+                count[link] += 1
+            a = tick - sent_tick
+            if age[link] < 0 or a < age[link]:
+                age[link] = a
     return np.frombuffer(count, dtype=np.uint8).reshape(n, n), np.frombuffer(age, dtype=np.intc).reshape(n, n).astype(np.int32, copy=False)
 
 
@@ -297,18 +302,12 @@ class WorldCore:
         objects would make every full collection longer."""
         sensed = self.sensed_obstacles(alive, bodies)
         given: dict[int, tuple] = {}
-        rows: dict[int, list] = {}  # id(broadcast) -> its wire row, built once for all its receivers
         q = self.q.tolist()
+        encode_rx = wire.encode_rx
         for i in np.flatnonzero(alive).tolist():
             items = due.get(i, ())
-            poses = []
-            for b in items:
-                row = rows.get(id(b))
-                if row is None:
-                    row = rows[id(b)] = b.wire_row
-                poses.append(row)
-            given[i] = tuple([(b.sender, b.tick) for b in items])
-            send(i, wire.encode_rx(i + 1, tick, q[i], sensed[i], poses))
+            given[i] = tuple([b.link for b in items])
+            send(i, encode_rx(i + 1, tick, q[i], sensed[i], [b.wire_row for b in items]))
         return given
 
     # -- commands --------------------------------------------------------------------------------
@@ -331,14 +330,8 @@ class WorldCore:
         """The deliveries the commands confirmed: a command of tick k is the receipt of rx(k), so
         every broadcast that rx carried was delivered, except the rows the agent refused.
         Returns (delivered count, age of the newest) per directed link."""
-        senders: list[int] = []
-        receivers: list[int] = []
-        ticks: list[int] = []
-        for a, m in cmds.items():
-            i = a - 1
-            if alive[i]:
-                receipt(given.get(i, ()), m.refused, i, senders, receivers, ticks)
-        return link_grids(self.form.n, tick, senders, receivers, ticks)
+        live = alive.tolist()
+        return link_grids(self.form.n, tick, [(a - 1, given.get(a - 1, ()), m.refused) for a, m in cmds.items() if live[a - 1]])
 
     def hold_missing(self, cmds: dict, live: set[int]) -> list[int]:
         """Live agents without a command this tick keep their last one (zero-order hold) for up to
