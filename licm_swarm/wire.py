@@ -568,7 +568,8 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         srm, trig = data.get("srm", False), data.get("trig", False)
         if type(srm) is not bool or type(trig) is not bool:
             raise _Bad
-        refused = [_int(row, 0, _COUNT_MAX) for row in _list(data.get("refused", []), _MAX_REFUSED)]
+        refused = _list(data.get("refused", []), _MAX_REFUSED)
+        refused = [_int(row, 0, _COUNT_MAX) for row in refused] if refused else []  # nearly always none
         rej = data.get("rej", {})
         if type(rej) is not dict or len(rej) > _MAX_REJ:
             raise _Bad
@@ -580,7 +581,12 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         if nxt is not None:
             if type(nxt) is not list or len(nxt) != 4:
                 raise _Bad
-            nxt = (_int(nxt[0], 0, _COUNT_MAX), _finite(nxt[1]), _finite(nxt[2]), _finite(nxt[3]))
+            seq, x, y, t = nxt
+            if not (type(seq) is int and 0 <= seq <= _COUNT_MAX):
+                raise _Bad
+            # _finite written out for the usual floats (the call costs more than the test)
+            nxt = (seq, x if type(x) is float and x - x == 0.0 else _finite(x), y if type(y) is float and y - y == 0.0 else _finite(y),
+                   t if type(t) is float and t - t == 0.0 else _finite(t))
     except (_Bad, KeyError):
         raise Reject("schema", "cmd") from None
     _own(msg_id, agent_from_key)
