@@ -404,8 +404,10 @@ def _row_sums(rows_x: list[float], rows_y: list[float]) -> tuple[float, float]:
 
 
 def _repulsion_one(qx: float, qy: float, sources: list, action_range: float, k_r: float) -> tuple[float, float]:
-    """:func:`repulsion` for one agent, operation for operation (inactive rows add +-0.0 too)."""
-    xs, ys = [], []
+    """:func:`repulsion` for one agent, operation for operation (inactive rows add +-0.0 too).
+    The rows are added as they are made, in order from 0.0: :func:`_row_sums`'s additions, without
+    the two lists."""
+    fx = fy = 0.0
     for sx, sy in sources:
         ax, ay = qx - sx, qy - sy
         rho = math.sqrt(ax * ax + ay * ay)
@@ -413,9 +415,9 @@ def _repulsion_one(qx: float, qy: float, sources: list, action_range: float, k_r
             factor = (k_r * (1.0 / rho - 1.0 / action_range) / (rho * rho)) / rho
         else:
             factor = 0.0 / 1.0
-        xs.append(ax * factor)
-        ys.append(ay * factor)
-    return _row_sums(xs, ys)
+        fx += ax * factor
+        fy += ay * factor
+    return fx, fy
 
 
 @dataclass(frozen=True)
@@ -476,11 +478,10 @@ def one_agent_command(
     """
     qx, qy = q
     # consensus, eq. (12)
-    xs, ys = [], []
+    cx = cy = 0.0  # summed in row order from 0.0, as _row_sums adds
     for ox, oy, dx, dy in nbr:
-        xs.append((ox - qx) - dx)
-        ys.append((oy - qy) - dy)
-    cx, cy = _row_sums(xs, ys)
+        cx += (ox - qx) - dx
+        cy += (oy - qy) - dy
     # repulsion, eq. (7) and (14): obstacles, then other agents
     fox, foy = _repulsion_one(qx, qy, obstacles, p.rho_m, p.k_r)
     fax, fay = _repulsion_one(qx, qy, agents, p.rho_a, p.k_r)

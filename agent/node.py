@@ -125,15 +125,18 @@ class AgentBrain:
         self.q, self.obs = msg.q, msg.obs
         table = self.table
         refused = []
+        me, n, tick = self.i, self.form.n, self.tick  # locals: read once per delivered row
+        remember = self.offset_diff if self.window else {}  # consensus neighbours whose history is kept
         for row, (sender, k, seq, x, y) in enumerate(msg.poses):
             j = sender - 1
-            if j == self.i or j >= self.form.n or k > self.tick:
+            if j == me or j >= n or k > tick:
                 self.rejects["bad_delivery"] += 1
                 refused.append(row)
                 continue
-            if j not in table or table[j][0] <= k:
+            held = table.get(j)
+            if held is None or held[0] <= k:
                 table[j] = (k, seq, (x, y))
-            if self.window and j in self.offset_diff:
+            if j in remember:
                 self._remember(j, k, x, y)
         inputs = self.inputs()
         out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities)
