@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -303,6 +304,33 @@ class AgentNode:
         return 2 if refused else 0
 
 
+NICE_ENV = "LICM_AGENT_NICE"
+
+
+def lower_priority(env: dict[str, str] | None = None) -> int:
+    """Opt-in: with ``LICM_AGENT_NICE=K`` in the environment the agent process adds K to its nice
+    value (before its session starts threads, which inherit it); returns the increment applied.
+
+    Why: on a machine with fewer cores than agents, the N agents woken by the rx messages compete
+    for the cores with the world's serial part of the tick (the rx it still has to send, the
+    telemetry, closing the tick), which every agent then waits for; a lower priority for the agents
+    lets the world win that contention.  Measured on the 2-core development machine, lockstep at
+    N = 24 with K = 5: faster in 9 of 13 back-to-back pairs, the medians of three series of pairs
+    -4 %, +4 % and +27 % - weak evidence on a shared, noisy machine; and agents at a lower priority
+    also yield to any other work there, so it is not the default.  Raising one's own nice value
+    needs no privilege."""
+    text = (os.environ if env is None else env).get(NICE_ENV, "").strip()
+    if not text:
+        return 0
+    try:
+        step = int(text)
+        os.nice(step)
+    except (ValueError, OSError) as exc:  # not a number, or a negative step without the privilege
+        log.warning("%s=%r ignored: %s", NICE_ENV, text, exc)
+        return 0
+    return step
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="licm-swarm agent", description="One agent process of a run.")
     parser.add_argument("--scenario", required=True, type=Path, help="resolved scenario JSON")
@@ -315,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
+    lower_priority()
     try:
         scenario = load_json(args.scenario)
         node = AgentNode(scenario, args.id, args.run_id, Endpoints(args.mode, tuple(args.connect), tuple(args.listen)), args.rejoin)

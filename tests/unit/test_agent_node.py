@@ -664,3 +664,26 @@ def test_a_restarted_agent_rejoins_with_rx_only():
         assert [(p[1], p[2]) for p in heard[k]] in ([], [(k, k - 15)])
         assert k != 18 or heard[k] == []
     assert any(heard[k] for k in range(16, 30) if k != 18)
+
+
+# ------------------------------------------------------------------------------------------
+# the opt-in priority of the agent processes (LICM_AGENT_NICE)
+
+
+def test_lower_priority_is_opt_in_and_ignores_bad_values(monkeypatch):
+    from licm_swarm.agent import node as agent_node
+
+    steps: list[int] = []
+    monkeypatch.setattr(agent_node.os, "nice", lambda step: steps.append(step) or step)
+    assert agent_node.lower_priority({}) == 0
+    assert agent_node.lower_priority({"LICM_AGENT_NICE": " "}) == 0
+    assert agent_node.lower_priority({"LICM_AGENT_NICE": "five"}) == 0
+    assert steps == []
+    assert agent_node.lower_priority({"LICM_AGENT_NICE": "5"}) == 5
+    assert steps == [5]
+
+    def refuse(step: int) -> int:
+        raise PermissionError("not allowed")
+
+    monkeypatch.setattr(agent_node.os, "nice", refuse)
+    assert agent_node.lower_priority({"LICM_AGENT_NICE": "-5"}) == 0  # a negative step without the privilege
