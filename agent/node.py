@@ -315,10 +315,10 @@ def lower_priority(env: dict[str, str] | None = None) -> int:
     for the cores with the world's serial part of the tick (the rx it still has to send, the
     telemetry, closing the tick), which every agent then waits for; a lower priority for the agents
     lets the world win that contention.  Measured on the 2-core development machine, lockstep at
-    N = 24 with K = 5: faster in 9 of 13 back-to-back pairs, the medians of three series of pairs
-    -4 %, +4 % and +27 % - weak evidence on a shared, noisy machine; and agents at a lower priority
-    also yield to any other work there, so it is not the default.  Raising one's own nice value
-    needs no privilege."""
+    N = 24 with K = 5 against K = 0, back to back: faster in 3 of 4 pairs, median 222 -> 234
+    ticks/s (+5 %) - within that shared machine's noise; and agents at a lower priority also yield
+    to any other work on the machine, so it is not the default.  Raising one's own nice value needs
+    no privilege."""
     text = (os.environ if env is None else env).get(NICE_ENV, "").strip()
     if not text:
         return 0
