@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -125,15 +126,18 @@ class AgentBrain:
         self.q, self.obs = msg.q, msg.obs
         table = self.table
         refused = []
+        me, n, tick = self.i, self.form.n, self.tick  # locals: read once per delivered row
+        remember = self.offset_diff if self.window else {}  # consensus neighbours whose history is kept
         for row, (sender, k, seq, x, y) in enumerate(msg.poses):
             j = sender - 1
-            if j == self.i or j >= self.form.n or k > self.tick:
+            if j == me or j >= n or k > tick:
                 self.rejects["bad_delivery"] += 1
                 refused.append(row)
                 continue
-            if j not in table or table[j][0] <= k:
+            held = table.get(j)
+            if held is None or held[0] <= k:
                 table[j] = (k, seq, (x, y))
-            if self.window and j in self.offset_diff:
+            if j in remember:
                 self._remember(j, k, x, y)
         inputs = self.inputs()
         out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities)
@@ -300,6 +304,33 @@ class AgentNode:
         return 2 if refused else 0
 
 
+NICE_ENV = "LICM_AGENT_NICE"
+
+
+def lower_priority(env: dict[str, str] | None = None) -> int:
+    """Opt-in: with ``LICM_AGENT_NICE=K`` in the environment the agent process adds K to its nice
+    value (before its session starts threads, which inherit it); returns the increment applied.
+
+    Why: on a machine with fewer cores than agents, the N agents woken by the rx messages compete
+    for the cores with the world's serial part of the tick (the rx it still has to send, the
+    telemetry, closing the tick), which every agent then waits for; a lower priority for the agents
+    lets the world win that contention.  Measured on the 2-core development machine, lockstep at
+    N = 24 with K = 5 against K = 0, back to back: faster in 3 of 4 pairs, median 222 -> 234
+    ticks/s (+5 %) - within that shared machine's noise; and agents at a lower priority also yield
+    to any other work on the machine, so it is not the default.  Raising one's own nice value needs
+    no privilege."""
+    text = (os.environ if env is None else env).get(NICE_ENV, "").strip()
+    if not text:
+        return 0
+    try:
+        step = int(text)
+        os.nice(step)
+    except (ValueError, OSError) as exc:  # not a number, or a negative step without the privilege
+        log.warning("%s=%r ignored: %s", NICE_ENV, text, exc)
+        return 0
+    return step
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="licm-swarm agent", description="One agent process of a run.")
     parser.add_argument("--scenario", required=True, type=Path, help="resolved scenario JSON")
@@ -313,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
+    lower_priority()
     try:
         scenario = load_json(args.scenario)
         ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))

@@ -14,6 +14,7 @@ to it), at a third of the cost - they run once per agent per tick.
 from __future__ import annotations
 
 import re
+import threading
 from typing import Annotated, Any, Literal, NamedTuple
 
 import msgpack
@@ -247,9 +248,18 @@ def encode(msg: _Msg) -> bytes:
     return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
 
 
+_packers = threading.local()  # a Packer per thread (a Packer is not thread-safe; several Zenoh threads encode)
+
+
 def encode_raw(data: dict[str, Any]) -> bytes:
-    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path)."""
-    return msgpack.packb(data, use_bin_type=True)
+    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path).
+    With this thread's own Packer: ``msgpack.packb`` builds a Packer per call, a quarter of the cost
+    of packing a small message."""
+    try:
+        packer = _packers.packer
+    except AttributeError:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(data)
 
 
 # typed encoders: the one place a message is built (the pydantic models above are their schema;
@@ -505,9 +515,8 @@ def _head(data: Any, fields: frozenset[str], kind: str) -> tuple[int, int]:
     agent id and a tick; returns (id, k)."""
     if type(data) is not dict:
         raise Reject("schema", "not a map")
-    for key in data:
-        if key not in fields:
-            raise _Bad
+    if not fields.issuperset(data):  # a key that is no field (one set operation in C, not a loop)
+        raise _Bad
     v = data.get("v", SCHEMA_VERSION)
     if not (type(v) in (int, float, bool) and v == SCHEMA_VERSION):  # pydantic's Literal[1] is lax here
         raise _Bad
@@ -528,12 +537,22 @@ def decode_rx(payload: bytes, agent_from_key: int | None = None) -> RxView:
         msg_id, k = _head(data, _RX_FIELDS, "rx")
         q = _vec2(data["q"])
         obs = [_vec2(o) for o in _list(data.get("obs", []), _MAX_OBS)]
-        poses = []
+        poses: list[tuple[int, int, int, float, float]] = []
+        append = poses.append
+        # the checks of _int and _finite written out per row: a row per delivery, up to N - 1 per rx,
+        # and five function calls a row cost more than the rest of the decoding
         for row in _list(data.get("poses", []), _MAX_POSES):
             if type(row) is not list or len(row) != 5:
                 raise _Bad
-            poses.append((_int(row[0], 1, _AGENT_MAX), _int(row[1], 0, _TICK_MAX), _int(row[2], 0, _COUNT_MAX),
-                          _finite(row[3]), _finite(row[4])))
+            sender, tick, seq, x, y = row
+            if not (type(sender) is int and 1 <= sender <= _AGENT_MAX and type(tick) is int and 0 <= tick <= _TICK_MAX
+                    and type(seq) is int and 0 <= seq <= _COUNT_MAX):
+                raise _Bad
+            if not (type(x) is float and x - x == 0.0):  # inf - inf and nan - nan are nan
+                x = _finite(x)
+            if not (type(y) is float and y - y == 0.0):
+                y = _finite(y)
+            append((sender, tick, seq, x, y))
     except (_Bad, KeyError):
         raise Reject("schema", "rx") from None
     _own(msg_id, agent_from_key)
@@ -549,7 +568,8 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         srm, trig = data.get("srm", False), data.get("trig", False)
         if type(srm) is not bool or type(trig) is not bool:
             raise _Bad
-        refused = [_int(row, 0, _COUNT_MAX) for row in _list(data.get("refused", []), _MAX_REFUSED)]
+        refused = _list(data.get("refused", []), _MAX_REFUSED)
+        refused = [_int(row, 0, _COUNT_MAX) for row in refused] if refused else []  # nearly always none
         rej = data.get("rej", {})
         if type(rej) is not dict or len(rej) > _MAX_REJ:
             raise _Bad
@@ -561,7 +581,12 @@ def decode_cmd(payload: bytes, agent_from_key: int | None = None) -> CmdView:
         if nxt is not None:
             if type(nxt) is not list or len(nxt) != 4:
                 raise _Bad
-            nxt = (_int(nxt[0], 0, _COUNT_MAX), _finite(nxt[1]), _finite(nxt[2]), _finite(nxt[3]))
+            seq, x, y, t = nxt
+            if not (type(seq) is int and 0 <= seq <= _COUNT_MAX):
+                raise _Bad
+            # _finite written out for the usual floats (the call costs more than the test)
+            nxt = (seq, x if type(x) is float and x - x == 0.0 else _finite(x), y if type(y) is float and y - y == 0.0 else _finite(y),
+                   t if type(t) is float and t - t == 0.0 else _finite(t))
     except (_Bad, KeyError):
         raise Reject("schema", "cmd") from None
     _own(msg_id, agent_from_key)
