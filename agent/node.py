@@ -35,7 +35,7 @@ from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child, settle_heap
 from licm_swarm.world import physics
-from licm_swarm.zsession import AccessRefused, Endpoints, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, closing, open_session
 
 log = logging.getLogger("licm_swarm.agent")
 
@@ -265,7 +265,7 @@ class AgentNode:
             # token this new session has not heard of yet must not leave a live leader for dead.
             for a in range(1, self.brain.form.n + 1):
                 self.brain.on_membership(a, False)
-        with session:
+        with closing(session, log):
             self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
             self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
             subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = [

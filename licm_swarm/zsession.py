@@ -10,12 +10,14 @@ and, on the router, the access rules (``licm_swarm/secure.py``), the same way fo
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import re
 import socket
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -203,6 +205,20 @@ def _preflight(ep: Endpoints) -> None:
         why = secure.diagnose(e, creds, timeout=1.0, settle=0.2)
         if why and " refused the session " not in why:  # the password is only judged by Zenoh's own handshake
             raise AccessRefused(why)
+
+
+@contextlib.contextmanager
+def closing(session: zenoh.Session, log: logging.Logger) -> Iterator[zenoh.Session]:
+    """``with closing(session, log):`` closes the session at the end; a close that fails (Zenoh's
+    "close operation timed out" when the network is gone or overloaded) is one warning line, not a
+    traceback over a run that already ended."""
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            log.warning("closing the Zenoh session: %s", _clean(str(exc)))
 
 
 def free_port(host: str = "127.0.0.1") -> int:

@@ -47,7 +47,7 @@ from licm_swarm import logs, seal, secure, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
 from licm_swarm.world.core import KEEP_TICKS, WorldCore
-from licm_swarm.zsession import AccessRefused, Endpoints, open_session
+from licm_swarm.zsession import AccessRefused, Endpoints, closing, open_session
 
 log = logging.getLogger("licm_swarm.world")
 
@@ -260,7 +260,7 @@ class World:
         except zenoh.ZError as exc:
             log.error("cannot open Zenoh session: %s", exc)
             return 2 if isinstance(exc, AccessRefused) else 3  # refused by the router (secure run), or unreachable
-        with session, contextlib.ExitStack() as declared:  # undeclared in reverse order: the token first
+        with closing(session, log), contextlib.ExitStack() as declared:  # undeclared in reverse order: the token first
             declare = declared.enter_context
             declare(session.declare_subscriber(self.keys.all_agent_uplinks, self.inbox.offer))
             declare(session.declare_subscriber(self.keys.ctl, self._on_ctl))
