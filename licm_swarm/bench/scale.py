@@ -9,7 +9,9 @@ a bare process started the usual way (``python -m licm_swarm.bench.bare``: the e
 dependencies imported, one session opened in the agents' mode) during the same run.
 
 The scenario is the generated polygon, which starts at least as far from the target as the
-paper's: the run travels (the figures say how far the leader got).
+paper's: the run travels (the figures say how far the leader got).  Reading ``smaps_rollup`` of
+every process costs CPU (0.3 ms a process: 30 ms a sample at 100 agents), so the run is sampled
+once a second; at five samples a second the 100-agent run's tick rate fell by about a quarter.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ def _mb(kb: float | None) -> float | None:
     return None if kb is None else round(kb / 1024.0, 1)
 
 
-def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: float = 0.2) -> dict:
+def measure(n: int, out: Path, k_max: int, topology: str = "auto", interval: float = 1.0) -> dict:
     peak: dict = {}
     bare: dict = {}
 
