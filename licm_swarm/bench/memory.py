@@ -1,4 +1,7 @@
-"""Peak RSS (VmHWM) of the emulator's processes during a run, against a bare Zenoh process.
+"""Peak RSS (VmHWM) and peak PSS of the emulator's processes during a run, against a bare Zenoh process.
+
+The roles are forked from the pre-imported launcher and share its pages: RSS counts those in every
+process, PSS (``smaps_rollup``) divides them among the processes sharing them.
 
 ``/proc/<pid>/status`` is polled while the run goes; VmHWM only grows, so the last value read
 before a process exits is its peak.  The bare process (:mod:`licm_swarm.bench.bare`) joins the
@@ -15,7 +18,7 @@ from pathlib import Path
 from licm_swarm.bench import emulator
 from licm_swarm.bench.bare import DEPENDENCIES
 from licm_swarm.bench.floor import HOST, child_env
-from licm_swarm.bench.procs import Group, pid_alive, proc_status
+from licm_swarm.bench.procs import Group, pid_alive, proc_pss_kb, proc_status
 
 # the baselines: every dependency of the emulator, and Zenoh + numpy alone (design.md section 6's figure)
 BARES = {"bare": ",".join(DEPENDENCIES), "bare-zenoh-numpy": "zenoh,numpy"}
@@ -44,7 +47,9 @@ def measure(out: Path, n: int = 6, k_max: int = 400, rate: float = 50.0, topolog
             for name, pid in pids.items():
                 st = proc_status(pid)
                 if st.get("VmHWM"):
-                    peaks[name] = {"VmHWM_kB": st["VmHWM"], "VmRSS_kB": st.get("VmRSS", 0)}
+                    pss = proc_pss_kb(pid) or 0  # shared pages counted once across the processes sharing them
+                    peaks[name] = {"VmHWM_kB": st["VmHWM"], "VmRSS_kB": st.get("VmRSS", 0),
+                                   "Pss_kB": max(pss, peaks.get(name, {}).get("Pss_kB", 0))}
             if not any(r.startswith("agent-") for r in running):
                 break
             time.sleep(interval)
@@ -53,6 +58,7 @@ def measure(out: Path, n: int = 6, k_max: int = 400, rate: float = 50.0, topolog
 
     metrics = emulator.up(n, out, k_max=k_max, clock="realtime", rate=rate, topology=topology, watch=watch)
     agents = [v["VmHWM_kB"] for k, v in peaks.items() if k.startswith("agent-")]
+    agent_pss = [v["Pss_kB"] for k, v in peaks.items() if k.startswith("agent-") and v.get("Pss_kB")]
     bare_kb = peaks.get("bare", {}).get("VmHWM_kB")
     med = statistics.median(agents) if agents else None
     return {
@@ -63,6 +69,8 @@ def measure(out: Path, n: int = 6, k_max: int = 400, rate: float = 50.0, topolog
         "bare_vmhwm_mb": _mb(bare_kb), "bare_zenoh_numpy_vmhwm_mb": _mb(peaks.get("bare-zenoh-numpy", {}).get("VmHWM_kB")),
         "bare_ready": bare_info.get("ready"),
         "agent_over_bare_mb": _mb(med - bare_kb) if (med is not None and bare_kb) else None,
+        "agent_pss_mb_median": _mb(statistics.median(agent_pss) if agent_pss else None),
+        "bare_pss_mb": _mb(peaks.get("bare", {}).get("Pss_kB")),
         "per_process_kB": peaks, "_pids": metrics.get("_pids", []),
     }
 

@@ -33,10 +33,11 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
         ("agent-steps/s", "agent_steps_per_s", ",.0f"), ("agents near obstacle", "agents_near_obstacle", "d"),
         ("agent-ticks in repulsion", "agent_ticks_in_repulsion", "d"), ("SRM kicks", "srm_triggers", "d"),
     ]),
-    "memory": ("Peak RSS (VmHWM, MB)", [
+    "memory": ("Peak RSS (VmHWM) and PSS (MB)", [
         ("N", "n", "d"), ("agent median", "agent_vmhwm_mb_median", ".1f"), ("agent max", "agent_vmhwm_mb_max", ".1f"),
         ("world", "world_vmhwm_mb", ".1f"), ("supervisor", "supervisor_vmhwm_mb", ".1f"), ("bare (all deps)", "bare_vmhwm_mb", ".1f"),
         ("bare (zenoh+numpy)", "bare_zenoh_numpy_vmhwm_mb", ".1f"), ("agent - bare", "agent_over_bare_mb", ".1f"),
+        ("agent PSS", "agent_pss_mb_median", ".1f"), ("bare PSS", "bare_pss_mb", ".1f"),
     ]),
     "startup": ("Startup: up -> first tick (s)", [
         ("N", "n", "d"), ("median", "up_to_first_tick_s_median", ".2f"), ("runs", "up_to_first_tick_s", "list"),
