@@ -303,10 +303,10 @@ def up(
     view: ViewOpt = None,
 ) -> None:
     """Run a scenario as real processes: one world, one OS process per agent, over Zenoh."""
-    from licm_swarm.supervisor.launch import UpOptions, run_up
+    from licm_swarm.supervisor.launch import TOPOLOGIES, UpOptions, run_up
 
-    if topology not in ("auto", "peer", "router"):
-        fail(f"--topology {topology!r}: use auto, peer or router")
+    if topology not in TOPOLOGIES:
+        fail(f"--topology {topology!r}: use {', '.join(TOPOLOGIES[:-1])} or {TOPOLOGIES[-1]}")
     secure = secure or secure_dir is not None
     if secure:
         run_id = _up_secure_checks(topology, listen, connect, wait_for, secure_dir, run_id)

@@ -225,12 +225,6 @@ class Launched:
             except ProcessLookupError:
                 pass
 
-    def kill(self) -> None:
-        self.send_signal(signal.SIGKILL)
-
-    def terminate(self) -> None:
-        self.send_signal(signal.SIGTERM)
-
 
 class Launcher:
     """Starts ``python -m licm_swarm.launcher`` (its imports run while the caller goes on) and
@@ -247,7 +241,6 @@ class Launcher:
         self.codes: dict[int, int] = {}
         self.answers: dict[str, dict[str, Any]] = {}
         self.gone = False
-        self.ready = False
         self._reader = threading.Thread(target=self._read, name="launcher-answers", daemon=True)
         self._reader.start()
 
@@ -261,9 +254,7 @@ class Launcher:
             with self.cond:
                 if "exited" in msg:
                     self.codes[int(msg["exited"])] = int(msg["code"])
-                elif "ready" in msg:
-                    self.ready = True
-                else:
+                elif "spawned" in msg or "refused" in msg:  # (its first line, "ready", needs no answer)
                     self.answers[str(msg.get("spawned", msg.get("refused")))] = msg
                 self.cond.notify_all()
         with self.cond:

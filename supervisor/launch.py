@@ -1,13 +1,13 @@
 """``licm-swarm up`` and ``licm-swarm supervise``: run and record one emulation.
 
 ``up`` opens the hub session first (peer mode listening on a free loopback port, or a router
-with ``--topology router``), then starts the world and one OS process per agent with
-the pre-imported launcher (:mod:`licm_swarm.launcher`: forked from a process that holds no Zenoh
-session and no thread, so no child pays the imports), or with ``subprocess`` (``launch="exec"``).  ``supervise`` launches
-nothing: it joins an existing Zenoh network (roles started elsewhere, e.g. containers).  Both
-wait for every liveliness token, start the run, record the world's telemetry into the same run
-directory as ``sim``, carry out process faults, and stop every child they started at the end,
-on error and on Ctrl-C.
+with ``--topology router``), then starts the world and one OS process per agent through the
+pre-imported launcher (:mod:`licm_swarm.launcher`: forked from a process that holds no Zenoh
+session and no thread, so no child pays the imports).  ``supervise`` launches nothing: it
+joins an existing Zenoh network (roles started elsewhere, e.g. containers).  Both wait for
+every liveliness token, start the run, record the world's telemetry into the same run directory
+as ``sim``, carry out process faults, and stop every child they started at the end, on error and
+on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ import os
 import queue
 import secrets
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
 from licm_swarm.launcher import Launcher, LauncherGone
 from licm_swarm.outcome import exit_code, summary_line
-from licm_swarm.proc import ENV_SUPERVISED, ChildProcess, settle_heap, stop_processes
+from licm_swarm.proc import ChildProcess, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
@@ -103,7 +102,6 @@ class UpOptions:
     connect: tuple[str, ...] = ()  # up: the hub also connects here (e.g. an outside router)
     wait_for: int = 0  # up: hold the first tick until this many observer tokens (licm/<run>/observer/*) are up
     wait_for_timeout: float = 300.0
-    launch: str = "fork"  # fork: through the pre-imported launcher; exec: a fresh `python -m` per role
     secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
     secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
     view: Any = None  # up --view: a licm_swarm.view.live.LiveView, handed every tick's telemetry (never waited for)
@@ -115,17 +113,6 @@ class Watch:
 
     inbox: "queue.SimpleQueue[tuple[str, bytes]]" = field(default_factory=queue.SimpleQueue)
     tokens: set[str] = field(default_factory=set)
-
-
-def spawn(name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
-    """Start ``python -m module args`` as a child whose output goes to ``log_dir/name.log``."""
-    log_path = log_dir / f"{name}.log"
-    env = {**os.environ, ENV_SUPERVISED: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
-    with open(log_path, "ab") as log:
-        popen = subprocess.Popen(
-            [sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
-        )
-    return Child(name, popen, log_path, agent_id)
 
 
 def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, grace: float = 1.0) -> None:
@@ -173,8 +160,7 @@ class Supervisor:
         self.topology = "router" if options.secure else choose_topology(options.topology, self.form.n)
 
     def _spawn(self, name: str, module: str, args: list[str], log_dir: Path, agent_id: int | None = None) -> Child:
-        if self.launcher is None:
-            return spawn(name, module, args, log_dir, agent_id)
+        assert self.launcher is not None  # started by run() for every run that launches its roles
         log_path = log_dir / f"{name}.log"
         try:
             return Child(name, self.launcher.spawn(name, module, args, log_path), log_path, agent_id)
@@ -305,7 +291,7 @@ class Supervisor:
             signal.signal(s, interrupt)
         t_up = time.monotonic()
         try:
-            if writer is not None and self.options.launch == "fork":
+            if writer is not None:
                 self.launcher = Launcher()  # its imports run while the network opens
             try:
                 session, child_ep = self._open_network()
