@@ -25,7 +25,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import NamedTuple
+from typing import Mapping, NamedTuple
 
 import zenoh
 
@@ -305,20 +305,76 @@ class AgentNode:
 
 
 NICE_ENV = "LICM_AGENT_NICE"
+RUNTIME_ENV = "LICM_AGENT_ZENOH_RUNTIME"
+SCHED_ENV = "LICM_AGENT_SCHED"
+# Zenoh's runtimes (app, acc, tx, rx, net: 6 worker threads by default) handed over to a single
+# worker: an agent has one busy link (to the world, or to the router) and one message each way per
+# tick, so more threads only add the hand-offs between them, and their wake-ups on a machine with
+# fewer cores than processes
+SINGLE_WORKER_RUNTIME = "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
 
 
-def lower_priority(env: dict[str, str] | None = None) -> int:
+def asked_tuning(env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """What :func:`tune_process` will set up in an agent started with ``env`` (pure: ``up``
+    records it in ``processes.json``): ``zenoh_runtime`` (``single worker``, ``zenoh`` for Zenoh's
+    defaults, ``ZENOH_RUNTIME`` for the environment's own, or the configuration text) and
+    ``sched`` (``batch`` or ``normal``)."""
+    env = os.environ if env is None else env
+    runtime = env.get(RUNTIME_ENV, "").strip()
+    if "ZENOH_RUNTIME" in env:
+        zenoh_runtime = "ZENOH_RUNTIME"
+    else:
+        zenoh_runtime = runtime or "single worker"
+    sched = env.get(SCHED_ENV, "").strip() or "batch"
+    return {"zenoh_runtime": zenoh_runtime, "sched": sched if sched in ("batch", "normal") else "normal"}
+
+
+def tune_process(env: Mapping[str, str] | None = None) -> dict[str, object]:
+    """Set up the agent process for a machine that runs many of them, before its session starts
+    any thread (every thread inherits it); returns what was applied.
+
+    - Zenoh's runtime: one worker thread (:data:`SINGLE_WORKER_RUNTIME`) unless ``ZENOH_RUNTIME``
+      is already set (the user's own wins) or ``LICM_AGENT_ZENOH_RUNTIME`` says otherwise
+      (``zenoh``: Zenoh's defaults; any other text: that runtime configuration).
+    - The scheduling policy ``SCHED_BATCH`` (``LICM_AGENT_SCHED=normal`` keeps ``SCHED_OTHER``):
+      a woken batch thread does not preempt the running one, so the N agents woken by the world's
+      rx messages do not interrupt the world while it still sends them; they run when a core
+      frees up, with the same share of the CPU.  Choosing it needs no privilege.
+    - ``LICM_AGENT_NICE=K`` (opt-in, :func:`lower_priority`) adds K to the nice value.
+
+    Measured (lockstep polygon on the 2-core development machine, ``python -m
+    licm_swarm.bench.profile``): at 100 agents (router) 39.5 -> 55.3 ticks/s and CPU per agent
+    per tick 0.36 -> 0.24 ms (either part alone: 46.4 and 45.0 ticks/s); at 24 agents the
+    lockstep / floor ratio 0.56 -> 0.64; at 6 agents no change."""
+    env = os.environ if env is None else env
+    asked = asked_tuning(env)
+    applied: dict[str, object] = {**asked, "nice": 0}
+    if asked["zenoh_runtime"] == "single worker":
+        os.environ["ZENOH_RUNTIME"] = SINGLE_WORKER_RUNTIME  # read by Zenoh when its first runtime starts
+    elif asked["zenoh_runtime"] not in ("zenoh", "ZENOH_RUNTIME"):
+        os.environ["ZENOH_RUNTIME"] = asked["zenoh_runtime"]
+    requested = env.get(SCHED_ENV, "").strip()
+    if requested not in ("", "batch", "normal"):
+        log.warning("%s=%r ignored: use batch or normal", SCHED_ENV, requested)
+    if asked["sched"] == "batch":
+        try:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except (AttributeError, OSError) as exc:  # not Linux, or a sandbox that refuses it: a little slower
+            log.warning("SCHED_BATCH not available: %s", exc)
+            applied["sched"] = "normal"
+    applied["nice"] = lower_priority(env)
+    return applied
+
+
+def lower_priority(env: Mapping[str, str] | None = None) -> int:
     """Opt-in: with ``LICM_AGENT_NICE=K`` in the environment the agent process adds K to its nice
     value (before its session starts threads, which inherit it); returns the increment applied.
 
-    Why: on a machine with fewer cores than agents, the N agents woken by the rx messages compete
-    for the cores with the world's serial part of the tick (the rx it still has to send, the
-    telemetry, closing the tick), which every agent then waits for; a lower priority for the agents
-    lets the world win that contention.  Measured on the 2-core development machine, lockstep at
-    N = 24 with K = 5 against K = 0, back to back: faster in 3 of 4 pairs, median 222 -> 234
-    ticks/s (+5 %) - within that shared machine's noise; and agents at a lower priority also yield
-    to any other work on the machine, so it is not the default.  Raising one's own nice value needs
-    no privilege."""
+    Measured on the 2-core development machine before :func:`tune_process` chose ``SCHED_BATCH``
+    (which settles the same contention without giving up the agents' share): lockstep at N = 24
+    with K = 5 against K = 0, back to back, median 222 -> 234 ticks/s (+5 %), within that shared
+    machine's noise; agents at a lower priority also yield to any other work on the machine, so it
+    is not the default.  Raising one's own nice value needs no privilege."""
     text = (os.environ if env is None else env).get(NICE_ENV, "").strip()
     if not text:
         return 0
@@ -344,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
-    lower_priority()
+    tuned = tune_process()
+    log.debug("process: %s", tuned)
     try:
         scenario = load_json(args.scenario)
         ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))

@@ -27,6 +27,7 @@ import numpy as np
 import zenoh
 
 from licm_swarm import seal, secure, wire
+from licm_swarm.agent.node import asked_tuning
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
@@ -500,7 +501,9 @@ class Supervisor:
         data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub, "topology": self.topology,
                 "launcher": self.launcher.popen.pid if self.launcher is not None else None,
                 "world": self.children[0].pid if self.children else None,
-                "agents": {str(a): c.pid for a, c in self.agents.items()}}
+                "agents": {str(a): c.pid for a, c in self.agents.items()},
+                # what the agents it starts set up in their process (agent/node.py tune_process), from its environment
+                "agent_process": asked_tuning() if self.children else None}
         (self.run_dir / "processes.json").write_text(json.dumps(data, indent=2) + "\n")
 
     def _expected_tokens(self) -> set[str]:

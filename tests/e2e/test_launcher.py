@@ -25,6 +25,14 @@ def _threads(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/task"))
 
 
+def _thread_names(pid: int) -> list[str]:
+    names = []
+    for t in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{t}/comm") as f:
+            names.append(f.read().strip())
+    return names
+
+
 @pytest.fixture
 def launcher():
     la = Launcher(start_new_session=True)
@@ -55,6 +63,13 @@ def test_forked_agents_open_sessions_while_the_launcher_stays_single_threaded(la
         for c in children:
             assert int(open(f"/proc/{c.pid}/stat").read().rsplit(")", 1)[1].split()[1]) == launcher.popen.pid  # ppid
             assert _threads(c.pid) > 1  # the child's own Zenoh runtime
+            # agent/node.py tune_process: every Zenoh runtime handed over to one worker ("app"), and
+            # SCHED_BATCH for every thread of the agent (set before the first one started)
+            names = _thread_names(c.pid)
+            assert not any(name.startswith(("rx-", "tx-", "acc-", "net-")) for name in names), names
+            assert any(name.startswith("app-") for name in names), names
+            assert {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{c.pid}/task")} == {os.SCHED_BATCH}
+        assert os.sched_getscheduler(launcher.popen.pid) == os.SCHED_OTHER  # the launcher itself is not changed
         children[0].send_signal(signal.SIGTERM)
         assert children[0].wait(10) == 0  # the agent's own SIGTERM handling: a clean stop, reaped by the launcher
         sub.undeclare()

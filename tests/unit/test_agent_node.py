@@ -667,7 +667,39 @@ def test_a_restarted_agent_rejoins_with_rx_only():
 
 
 # ------------------------------------------------------------------------------------------
-# the opt-in priority of the agent processes (LICM_AGENT_NICE)
+# the agent process's set-up: Zenoh runtime, scheduling policy, the opt-in nice (tune_process)
+
+
+def test_asked_tuning_defaults_and_overrides():
+    from licm_swarm.agent.node import asked_tuning
+
+    assert asked_tuning({}) == {"zenoh_runtime": "single worker", "sched": "batch"}
+    assert asked_tuning({"LICM_AGENT_ZENOH_RUNTIME": "zenoh", "LICM_AGENT_SCHED": "normal"}) == {"zenoh_runtime": "zenoh", "sched": "normal"}
+    assert asked_tuning({"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"})["zenoh_runtime"] == "ZENOH_RUNTIME"  # the user's own wins
+    assert asked_tuning({"LICM_AGENT_ZENOH_RUNTIME": "(app: (worker_threads: 2))"})["zenoh_runtime"] == "(app: (worker_threads: 2))"
+    assert asked_tuning({"LICM_AGENT_SCHED": "fifo"})["sched"] == "normal"  # unknown: not applied
+
+
+def test_tune_process_sets_the_runtime_and_the_policy_it_says(monkeypatch, caplog):
+    from licm_swarm.agent import node as agent_node
+
+    calls: list[int] = []
+    monkeypatch.setattr(agent_node.os, "sched_setscheduler", lambda pid, policy, param: calls.append(policy))
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    applied = agent_node.tune_process({})
+    assert applied == {"zenoh_runtime": "single worker", "sched": "batch", "nice": 0}
+    assert agent_node.os.environ["ZENOH_RUNTIME"] == agent_node.SINGLE_WORKER_RUNTIME and calls == [agent_node.os.SCHED_BATCH]
+    monkeypatch.delenv("ZENOH_RUNTIME")
+    calls.clear()
+    applied = agent_node.tune_process({"LICM_AGENT_ZENOH_RUNTIME": "zenoh", "LICM_AGENT_SCHED": "normal"})
+    assert applied["sched"] == "normal" and calls == [] and "ZENOH_RUNTIME" not in agent_node.os.environ
+
+    def refuse(pid: int, policy: int, param: object) -> None:
+        raise PermissionError("not here")
+
+    monkeypatch.setattr(agent_node.os, "sched_setscheduler", refuse)
+    assert agent_node.tune_process({"LICM_AGENT_ZENOH_RUNTIME": "zenoh"})["sched"] == "normal"  # refused: said, not claimed
+    assert "SCHED_BATCH not available" in caplog.text
 
 
 def test_lower_priority_is_opt_in_and_ignores_bad_values(monkeypatch):
