@@ -309,8 +309,34 @@ def encode_status(kind: str, **fields: Any) -> bytes:
 
 
 # ------------------------------------------------------------------------------------------------
-# telemetry: world -> supervisor, one message per tick (the field table below is its schema;
-# docs/protocol.md lists the same fields and encodings, and a test holds the two equal)
+# telemetry: world -> supervisor, one msgpack map per tick (the field table below is its schema;
+# docs/protocol.md lists the same fields and encodings, and a test holds the two equal).  A
+# message is a msgpack array of the maps of one or more consecutive ticks: the world batches them
+# (world/node.py TelemetryBatch), since a Zenoh message costs both ends more than decoding its
+# content does.
+
+TELEMETRY_BATCH_MAX = 64  # ticks in one telemetry message at most; a message with more is refused
+
+
+def telemetry_message(frames: list[bytes]) -> bytes:
+    """One telemetry message of the encoded per-tick maps ``frames`` (:func:`encode_telemetry`):
+    a msgpack array header and the maps as they are, not packed again."""
+    count = len(frames)
+    if not 1 <= count <= TELEMETRY_BATCH_MAX:
+        raise ValueError(f"a telemetry message holds 1 to {TELEMETRY_BATCH_MAX} ticks, not {count}")
+    header = bytes([0x90 | count]) if count < 16 else b"\xdc" + count.to_bytes(2, "big")
+    return header + b"".join(frames)
+
+
+def unpack_telemetry(payload: bytes) -> list[Any]:
+    """The per-tick maps of one telemetry message (each still to be validated); raises
+    :class:`Reject` for the whole message (``oversized``, ``undecodable``, ``schema``)."""
+    frames = unpack(payload)
+    if type(frames) is not list or not frames:
+        raise Reject("schema", "telemetry: not an array of ticks")
+    if len(frames) > TELEMETRY_BATCH_MAX:
+        raise Reject("oversized", f"{len(frames)} ticks in one telemetry message")
+    return frames
 
 
 class TelemetryGrid(NamedTuple):

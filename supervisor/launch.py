@@ -388,22 +388,21 @@ class Supervisor:
                         last_start = time.monotonic()
                     continue
                 if kind == "telemetry":
-                    tel = self.intake.telemetry(payload)
-                    if tel is None:
-                        continue
-                    if self.first_tick_s is None:
+                    ticks = self.intake.telemetry_message(payload)  # one or more ticks, in order
+                    if ticks and self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
-                    writer.record(tel.record)
-                    links.add(tel)
-                    if self.options.view is not None:  # --view: the telemetry's bytes, logged by the viewer's thread
-                        self.options.view.submit_telemetry(tel)
-                    self.last_telemetry = tel
-                    for a in tel.late:
-                        writer.event("late", tel.record.tick, agent=a)
-                    progress.update(tel, self.form, links)
-                    if self.faults.pending:  # (nothing to do without process faults)
-                        self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
-                    if final_tick is not None and tel.record.tick >= final_tick:
+                    for tel in ticks:
+                        writer.record(tel.record)
+                        links.add(tel)
+                        if self.options.view is not None:  # --view: the telemetry's bytes, logged by the viewer's thread
+                            self.options.view.submit_telemetry(tel)
+                        self.last_telemetry = tel
+                        for a in tel.late:
+                            writer.event("late", tel.record.tick, agent=a)
+                        progress.update(tel, self.form, links)
+                        if self.faults.pending:  # (nothing to do without process faults)
+                            self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
+                    if final_tick is not None and ticks and ticks[-1].record.tick >= final_tick:
                         break
                 elif kind == "status":
                     msg = self.intake.status(payload)

@@ -162,12 +162,28 @@ def _reject(data: dict, n: int) -> wire.Reject:
 
 
 def decode_telemetry(payload: bytes, n: int) -> Telemetry:
-    """Validate one telemetry payload for a run of ``n`` agents; raise :class:`wire.Reject`.
+    """Validate one tick's telemetry map (encoded) for a run of ``n`` agents; raise :class:`wire.Reject`."""
+    return telemetry_from_map(wire.unpack(payload), n)
+
+
+def decode_telemetry_message(payload: bytes, n: int) -> list[Telemetry | wire.Reject]:
+    """A telemetry message (``wire.telemetry_message``: the maps of one or more ticks): per tick its
+    telemetry, or why it is refused; raises :class:`wire.Reject` when the message as a whole is."""
+    out: list[Telemetry | wire.Reject] = []
+    for data in wire.unpack_telemetry(payload):
+        try:
+            out.append(telemetry_from_map(data, n))
+        except wire.Reject as rej:
+            out.append(rej)
+    return out
+
+
+def telemetry_from_map(data: Any, n: int) -> Telemetry:
+    """Validate one tick's telemetry (a decoded map) for a run of ``n`` agents; raise :class:`wire.Reject`.
 
     Per tick this only checks (types, byte lengths, finite poses and commands); no array is
     made until something reads one, and the writer and the link statistics read the bytes.
     """
-    data = wire.unpack(payload)
     if not isinstance(data, dict) or data.get("v") != wire.SCHEMA_VERSION or data.get("kind") != "telemetry":
         raise wire.Reject("schema", "not telemetry")
     k, leader = data.get("k"), data.get("leader")
@@ -406,11 +422,31 @@ class Intake:
         self.fault_events: set[tuple[str, int]] = set()
         self._ahead: tuple[int, int] = (-2, 0)  # (last tick refused beyond the window, how many in a row)
 
-    def telemetry(self, payload: bytes) -> Telemetry | None:
+    def telemetry_message(self, payload: bytes) -> list[Telemetry]:
+        """The ticks of one telemetry message that are taken (each checked as :meth:`telemetry` does)."""
         try:
-            tel = decode_telemetry(payload, self.n)
+            frames = decode_telemetry_message(payload, self.n)
         except wire.Reject as rej:
             self.rejects[rej.reason] += 1
+            return []
+        taken = []
+        for frame in frames:
+            tel = self._take(frame)
+            if tel is not None:
+                taken.append(tel)
+        return taken
+
+    def telemetry(self, frame: bytes) -> Telemetry | None:
+        """One tick's telemetry map (encoded), if it is taken."""
+        try:
+            tel = decode_telemetry(frame, self.n)
+        except wire.Reject as rej:
+            tel = rej
+        return self._take(tel)
+
+    def _take(self, tel: Telemetry | wire.Reject) -> Telemetry | None:
+        if isinstance(tel, wire.Reject):
+            self.rejects[tel.reason] += 1
             return None
         k, last = tel.record.tick, self.last_tick
         if last is not None and k <= last:

@@ -38,7 +38,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
@@ -164,6 +164,59 @@ class Inbox:
             return dict(self.round.got)
 
 
+class TelemetryBatch:
+    """The telemetry of several ticks in one message (``wire.telemetry_message``).
+
+    A message costs the world's put, Zenoh's threads on both ends and the supervisor's wake-up -
+    at 6 agents more CPU than the tick's telemetry itself, on the cores the agents need.  A tick's
+    map waits for at most ``max_ticks`` ticks or ``max_wait_s`` since the last message, whichever
+    comes first, so at slow rates (realtime at 20-50 Hz) every tick still goes out alone; the ticks
+    in ``urgent`` (around a process fault, which the supervisor carries out when it sees the
+    tick) go out at once.  :meth:`flush` sends what waits (before any status, so the supervisor
+    sees the ticks before what follows them).
+
+    Measured (lockstep 6-agent polygon, 2 cores): one message per tick against none at all,
+    720 against 850 ticks/s."""
+
+    def __init__(self, put: Callable[[bytes], None], urgent: set[int] | None = None, max_ticks: int = 32,
+                 max_wait_s: float = 0.02, max_bytes: int = 256 * 1024) -> None:
+        self.put = put
+        self.urgent = urgent or set()
+        self.max_ticks = min(max_ticks, wire.TELEMETRY_BATCH_MAX)
+        self.max_wait_s = max_wait_s
+        self.max_bytes = max_bytes
+        self.frames: list[bytes] = []
+        self.size = 0
+        self.last = -float("inf")  # monotonic time of the last message: the first tick goes out at once
+
+    def add(self, tick: int, frame: bytes) -> None:
+        self.frames.append(frame)
+        self.size += len(frame)
+        if (len(self.frames) >= self.max_ticks or self.size >= self.max_bytes or tick in self.urgent
+                or time.monotonic() - self.last >= self.max_wait_s):
+            self.flush()
+
+    def flush(self) -> None:
+        if self.frames:
+            frames, self.frames, self.size = self.frames, [], 0
+            self.put(wire.telemetry_message(frames))
+            self.last = time.monotonic()
+
+
+def urgent_ticks(faults: list) -> set[int]:
+    """Ticks whose telemetry the world sends at once: the supervisor carries out a process fault
+    (crash, freeze, a restart, a freeze's end) when it sees its tick, so those ticks must not wait
+    in a batch (a few ticks either side: the leader's id, the restart counted from the tick seen)."""
+    ticks: set[int] = set()
+    for f in faults:
+        if f.kind not in ("crash", "freeze"):
+            continue
+        marks = [f.start] + ([f.end] if f.end is not None else []) + ([f.start + f.restart_after] if f.restart_after else [])
+        for t in marks:
+            ticks.update(range(max(0, t - 2), t + 4))
+    return ticks
+
+
 class World:
     """One run's world process: :class:`WorldCore` behind Zenoh; :meth:`run` blocks until the run
     ends and returns an exit code."""
@@ -189,6 +242,7 @@ class World:
         self.pub_rx: list[Any] = []
         self.pub_tel: Any = None
         self.pub_status: Any = None
+        self.telemetry = TelemetryBatch(lambda payload: self.pub_tel.put(payload), urgent_ticks(scenario.faults))
 
     @property
     def alive(self) -> np.ndarray:
@@ -278,6 +332,7 @@ class World:
             return 2 if self.refused else code
 
     def _status(self, kind: str, **fields: object) -> None:
+        self.telemetry.flush()  # the ticks before the event first
         self.pub_status.put(wire.encode_status(kind, **fields))
 
     def _wait_for_start(self) -> bool:
@@ -372,7 +427,7 @@ class World:
             # the previous tick's telemetry goes out while the agents compute this tick's commands
             telemetry = core.take_telemetry()
             if telemetry is not None:
-                self.pub_tel.put(telemetry)
+                self.telemetry.add(opened.tick - 1, telemetry)
             t2 = time.monotonic()
             cmds = self.inbox.wait(t0 + 0.95 * period if realtime else time.monotonic() + deadline_s)
             t3 = time.monotonic()
@@ -392,11 +447,13 @@ class World:
                     overruns += 1
         telemetry = core.take_telemetry()
         if telemetry is not None:
-            self.pub_tel.put(telemetry)
+            self.telemetry.add(core.tick - 1, telemetry)
+        self.telemetry.flush()
         # final pose row; commands of the last tick that are still on their way are accounted there
         if core.missing and reason != "interrupted":
             time.sleep(min(0.2, deadline_s))
-        self.pub_tel.put(core.final_telemetry(self._late_commands()))
+        self.telemetry.add(core.tick, core.final_telemetry(self._late_commands()))
+        self.telemetry.flush()
         tick = core.tick
         wall = time.monotonic() - t_start
         self._status(

@@ -41,7 +41,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from licm_swarm import wire
-from licm_swarm.supervisor.monitor import _layout, decode_telemetry
+from licm_swarm.supervisor.monitor import _layout, decode_telemetry_message
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
 from tests.e2e.conftest import read_json, wait_for
@@ -106,6 +106,11 @@ def telemetry_template() -> dict:
     raw = {key: bytes(size) for key, size in _layout(N)}
     return {"v": 1, "kind": "telemetry", "k": 0, "n": N, "leader": N - 1, **raw, "late": [], "tick_s": 0.0,
             "world_rejects": 0, "agent_rejects": 0}
+
+
+def pack(shot: Shot, data: dict) -> bytes:
+    """The payload of a shot: a message map, or for telemetry a message of that one tick (an array)."""
+    return msgpack.packb([data] if shot.route == "telemetry" else data, use_bin_type=True)
 
 
 def as_dict(msg: Any) -> dict:
@@ -330,8 +335,16 @@ def fate(shot: Shot, payload: bytes, view: RunView) -> dict[str, str | None]:
         r = reason_of(dec)
         return {f"agent{shot.agent}": r} if r else tick_fate(shot, dec().k, view)
     if shot.route == "telemetry":
-        r = reason_of(lambda: decode_telemetry(payload, N))
-        return {"supervisor": r} if r else tick_fate(shot, decode_telemetry(payload, N).record.tick, view)
+        try:
+            frames = decode_telemetry_message(payload, N)
+        except wire.Reject as rej:
+            return {"supervisor": rej.reason}
+        bad = [f.reason for f in frames if isinstance(f, wire.Reject)]
+        if bad:  # every tick of the message refused on its own (forged messages are never part valid)
+            assert len(bad) == len(frames), frames
+            return {"supervisor": bad}
+        (tel,) = frames
+        return tick_fate(shot, tel.record.tick, view)
     if shot.route == "status":
         r = reason_of(lambda: wire.decode(payload, wire.StatusMsg))
         return {"supervisor": r} if r else status_fate(wire.unpack(payload), view)
@@ -397,14 +410,15 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
             if hash(payload) in forged:  # our own messages come back to our subscribers
                 return
         try:
-            data = wire.unpack(payload)
+            frames = wire.unpack(payload)
         except wire.Reject:
             return
-        if isinstance(data, dict) and data.get("n") == N and type(data.get("k")) is int and isinstance(data.get("alive"), bytes):
-            if data["k"] <= k_max and len(data["alive"]) == N and data["k"] > view.tick:
-                view.tick = data["k"]
-                if view.dead_since is None and data["alive"][DEAD - 1] == 0:
-                    view.dead_since = data["k"]
+        for data in frames if isinstance(frames, list) else []:  # the ticks of one telemetry message
+            if isinstance(data, dict) and data.get("n") == N and type(data.get("k")) is int and isinstance(data.get("alive"), bytes):
+                if data["k"] <= k_max and len(data["alive"]) == N and data["k"] > view.tick:
+                    view.tick = data["k"]
+                    if view.dead_since is None and data["alive"][DEAD - 1] == 0:
+                        view.dead_since = data["k"]
 
     def on_status(sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -456,7 +470,7 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
                 data = aim(shot, view)
                 if shot.route == "ctl" and data is not None and data.get("cmd") == "stop":
                     data["cmd"] = "start"  # a valid stop ends the run, as the supervisor's does (not detectable)
-                payload = shot.raw if data is None else msgpack.packb(data, use_bin_type=True)
+                payload = shot.raw if data is None else pack(shot, data)
                 try:
                     fates = fate(shot, payload, view)
                 except Amb:
@@ -466,11 +480,12 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
                         if shot.route == "down":
                             racing["agent2"] += 1
                     else:
-                        payload = msgpack.packb(reaim(data, view), use_bin_type=True)
+                        payload = pack(shot, reaim(data, view))
                         fates = fate(shot, payload, view)
                 for process, reason in fates.items():
-                    if reason is not None:
-                        expected[process][reason] += 1
+                    for r in reason if isinstance(reason, list) else [reason]:
+                        if r is not None:
+                            expected[process][r] += 1
                 other = shot.key_tail.startswith("OTHER")
                 key = shot.key_tail.replace("OTHER", "licm/not-this-run", 1) if other else f"{prefix}/{shot.key_tail}"
                 with lock:

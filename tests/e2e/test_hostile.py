@@ -41,7 +41,8 @@ def garbage_payloads(run_id: str, n: int) -> list[tuple[str, bytes]]:
             out += [(f"{p}/world/state/{i}", msgpack.packb(nan)), (f"{p}/agent/{i}/cmd", msgpack.packb(inf)),
                     (f"{p}/agent/{i}/cmd", msgpack.packb(spoof)), (f"{p}/agent/{i}/pose", msgpack.packb(pose)),
                     (f"{p}/world/rx/{i}", msgpack.packb(rx))]
-    out.append((f"{p}/telemetry", msgpack.packb({"v": 1, "kind": "telemetry", "k": 5, "n": n, "leader": 0, "q": b"\x00" * 3})))
+    bad_tick = {"v": 1, "kind": "telemetry", "k": 5, "n": n, "leader": 0, "q": b"\x00" * 3}
+    out += [(f"{p}/telemetry", msgpack.packb(bad_tick)), (f"{p}/telemetry", msgpack.packb([bad_tick, bad_tick]))]  # a map, a message of two
     # round robin over the keys: every receiver gets garbage within the first few dozen puts,
     # however short the run (a lockstep hexagon lasts about a second)
     by_key: dict[str, list[bytes]] = {}

@@ -674,7 +674,8 @@ def test_asked_tuning_defaults_and_overrides():
     from licm_swarm.agent.node import asked_tuning
 
     assert asked_tuning({}) == {"zenoh_runtime": "single worker", "sched": "batch"}
-    assert asked_tuning({"LICM_AGENT_ZENOH_RUNTIME": "zenoh", "LICM_AGENT_SCHED": "normal"}) == {"zenoh_runtime": "zenoh", "sched": "normal"}
+    opted_out = {"LICM_AGENT_ZENOH_RUNTIME": "zenoh", "LICM_AGENT_SCHED": "normal"}
+    assert asked_tuning(opted_out) == {"zenoh_runtime": "zenoh", "sched": "normal"}
     assert asked_tuning({"ZENOH_RUNTIME": "(rx: (worker_threads: 3))"})["zenoh_runtime"] == "ZENOH_RUNTIME"  # the user's own wins
     assert asked_tuning({"LICM_AGENT_ZENOH_RUNTIME": "(app: (worker_threads: 2))"})["zenoh_runtime"] == "(app: (worker_threads: 2))"
     assert asked_tuning({"LICM_AGENT_SCHED": "fifo"})["sched"] == "normal"  # unknown: not applied

@@ -165,6 +165,49 @@ def test_the_supervisor_takes_telemetry_in_order_and_resyncs_only_on_a_run_of_ti
     assert intake.telemetry(bad) is None and intake.rejects["schema"] == 1
 
 
+def test_a_telemetry_message_is_taken_tick_by_tick_and_refused_whole_only_when_it_is_no_message():
+    w = square_world()
+    intake = Intake(w.keys, 4, k_max=100)
+    taken = intake.telemetry_message(wire.telemetry_message([telemetry(w, k) for k in range(3)]))
+    assert [t.record.tick for t in taken] == [0, 1, 2] and not intake.rejects
+    # within a message each tick is checked on its own: an old one and a malformed one are refused, the next taken
+    bad = wire.encode_raw({**wire.unpack(telemetry(w, 3)), "late": [5]})
+    taken = intake.telemetry_message(wire.telemetry_message([telemetry(w, 2), bad, telemetry(w, 3)]))
+    assert [t.record.tick for t in taken] == [3] and intake.rejects == {"old_tick": 1, "schema": 1}
+    # no message at all: a bare map, an empty array, too many ticks, garbage - one reject each
+    for payload in (telemetry(w, 4), wire.encode_raw([]), wire.encode_raw([{}] * (wire.TELEMETRY_BATCH_MAX + 1)), b"\xc1"):
+        assert intake.telemetry_message(payload) == []
+    assert intake.rejects == {"old_tick": 1, "schema": 3, "oversized": 1, "undecodable": 1} and intake.last_tick == 3
+
+
+def test_the_world_batches_telemetry_but_never_past_its_limits_nor_around_a_process_fault(monkeypatch):
+    from licm_swarm.world import node as world_node
+    from licm_swarm.world.node import TelemetryBatch, urgent_ticks
+
+    now = [100.0]
+    monkeypatch.setattr(world_node.time, "monotonic", lambda: now[0])
+    sent: list[list[int]] = []
+    batch = TelemetryBatch(lambda payload: sent.append([m["k"] for m in wire.unpack(payload)]), urgent={50}, max_ticks=4,
+                           max_wait_s=0.02)
+    batch.add(0, wire.encode_raw({"k": 0}))  # the first tick goes out at once
+    for k in range(1, 9):
+        batch.add(k, wire.encode_raw({"k": k}))
+    assert sent == [[0], [1, 2, 3, 4], [5, 6, 7, 8]]  # max_ticks
+    batch.add(9, wire.encode_raw({"k": 9}))
+    now[0] += 0.05
+    batch.add(10, wire.encode_raw({"k": 10}))  # 50 ms since the last message: both go
+    batch.add(49, wire.encode_raw({"k": 49}))
+    batch.add(50, wire.encode_raw({"k": 50}))  # urgent: at once, with what waited
+    batch.add(51, wire.encode_raw({"k": 51}))
+    batch.flush()
+    batch.flush()  # nothing waits: nothing is sent
+    assert sent[3:] == [[9, 10], [49, 50], [51]]
+    faults = [FaultConfig(kind="crash", target=2, start=100, restart_after=30), FaultConfig(kind="freeze", target=1, start=10, end=20),
+              FaultConfig(kind="loss", p=0.5, start=300, end=400)]
+    ticks = urgent_ticks(faults)
+    assert {100, 101, 130, 131, 10, 11, 20, 21} <= ticks and not ticks & set(range(300, 400)) and 200 not in ticks
+
+
 def status(kind: str, **fields) -> bytes:
     return wire.encode_raw({"v": 1, "kind": kind, **fields})
 
