@@ -439,10 +439,9 @@ class Intake:
     def telemetry(self, frame: bytes) -> Telemetry | None:
         """One tick's telemetry map (encoded), if it is taken."""
         try:
-            tel = decode_telemetry(frame, self.n)
+            return self._take(decode_telemetry(frame, self.n))
         except wire.Reject as rej:
-            tel = rej
-        return self._take(tel)
+            return self._take(rej)
 
     def _take(self, tel: Telemetry | wire.Reject) -> Telemetry | None:
         if isinstance(tel, wire.Reject):
