@@ -21,7 +21,7 @@ from licm_swarm import geometry
 from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
-from licm_swarm.geometry import leader_goal, stop_reached, update_heading
+from licm_swarm.geometry import leader_goal, stop_reached, stop_rule, update_heading
 from licm_swarm.world import physics
 
 __all__ = ["Engine", "EngineResult", "TickRecord", "VelocityHistory", "ideal_inputs", "leader_goal", "run",
@@ -189,8 +189,7 @@ class Engine:
     def done(self) -> str | None:
         """Why the run should stop now, or None."""
         stop = self.scenario.stop
-        goal = leader_goal(self.scenario, self.form, self.q, self.alive, self.form.leader)
-        if stop_reached(self.q, self.form, self.form.leader, self.alive, stop.arrival_tolerance, stop.formation_tolerance, goal):
+        if stop_rule(self.scenario, self.form, self.q, self.alive, self.form.leader):
             return "arrived"
         if self.tick >= stop.k_max:
             return "k_max"

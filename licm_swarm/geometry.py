@@ -41,12 +41,24 @@ def within_range(q_a: np.ndarray, q_b: np.ndarray, radius: float) -> np.ndarray:
     return norm2(q_a - q_b) <= radius
 
 
+SMALL_BATCH = 32  # up to this many rows, plain floats beat numpy's per-call cost (the same operations)
+
+
 def saturate(u: FloatArray, v_max: float) -> FloatArray:
     """Scale each row of ``u`` (B, 2) down to speed ``v_max`` if faster.
 
     A row with a NaN or inf component is dropped whole (zero command: never redirected); rows
     too large to square are first scaled by their largest component so the direction is kept.
+    Up to :data:`SMALL_BATCH` rows row by row with :func:`saturate_one` (operation for operation
+    the same, so the same bits: a test holds the two paths equal), else vectorised.
     """
+    if len(u) <= SMALL_BATCH:
+        return np.array([saturate_one(x, y, v_max) for x, y in u.tolist()], dtype=float).reshape(-1, 2)
+    return saturate_vectorised(u, v_max)
+
+
+def saturate_vectorised(u: FloatArray, v_max: float) -> FloatArray:
+    """:func:`saturate` with numpy, for any number of rows."""
     u = np.where(np.isfinite(u).all(axis=1)[:, None], u, 0.0)
     largest = np.max(np.abs(u), axis=1)
     u = np.where((largest > 1e150)[:, None], u / np.where(largest > 0, largest, 1.0)[:, None], u)
@@ -163,6 +175,29 @@ def leader_goal(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.nd
     else:
         sensed = sources
     return np.array(clear_goal((float(form.target[0]), float(form.target[1])), sensed.tolist(), scenario.gains.rho_m))
+
+
+GOAL_REACH = 3.0  # clear_goal's answer is within this many clearances of the target (see stop_rule)
+
+
+def stop_rule(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: int) -> bool:
+    """:func:`stop_reached` with the leader's goal in effect (:func:`leader_goal`) - the world's
+    and the engine's stop rule.
+
+    The goal is only worked out when the leader is near enough the target to be within the arrival
+    tolerance of any goal :func:`clear_goal` can return: a radial projection lies within one
+    clearance of the target, the crossing of two circles around sources within two clearances of
+    it within three, so no goal is further than ``GOAL_REACH`` clearances (the ``paper`` law's is
+    the target itself).  Farther away the answer is False either way; the goal's cost (sensing the
+    obstacles and bodies, the candidates) is then not paid on every tick of the way."""
+    stop = scenario.stop
+    reach = stop.arrival_tolerance + (0.0 if scenario.control.law == "paper" else GOAL_REACH * scenario.gains.rho_m)
+    lx, ly = q[leader].tolist()
+    tx, ty = form.target.tolist()
+    if norm_one(lx - tx, ly - ty) > reach * (1.0 + 1e-9) + 1e-12:
+        return False
+    goal = leader_goal(scenario, form, q, alive, leader)
+    return stop_reached(q, form, leader, alive, stop.arrival_tolerance, stop.formation_tolerance, goal)
 
 
 def stop_reached(

@@ -237,6 +237,11 @@ class WorldCore:
         out: dict[int, list[list[float]]] = {int(i): [] for i in live}
         if len(sources) == 0 or len(live) == 0:
             return out
+        if len(live) * len(sources) <= 256:  # a few agents and obstacles: plain floats, the same operations
+            points = sources.tolist()
+            for a, (x, y) in zip(live.tolist(), self.q[live].tolist()):
+                out[a] = [p for p in points if geometry.norm_one(x - p[0], y - p[1]) <= r]
+            return out
         if len(live) * len(sources) <= 200_000:
             close = geometry.within_range(self.q[live][:, None, :], sources[None, :, :], r)
             rows, cols = np.nonzero(close)
@@ -421,8 +426,7 @@ class WorldCore:
         self.broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items())
                            if m.next is not None]
         self.tick = tick + 1
-        if geometry.stop_reached(self.q, self.form, leader, alive, sc.stop.arrival_tolerance, sc.stop.formation_tolerance,
-                                 geometry.leader_goal(sc, self.form, self.q, alive, leader)):
+        if geometry.stop_rule(sc, self.form, self.q, alive, leader):
             return "arrived"
         if self.tick >= sc.stop.k_max:
             return "k_max"

@@ -157,3 +157,71 @@ def test_attraction_points_to_target(q, t, g):
     assert float(f @ to_target) > 0.0
     assert abs(f[0] * to_target[1] - f[1] * to_target[0]) <= 1e-9 * float(norm2(f[None, :])[0]) * dist
     assert math.isclose(float(norm2(f[None, :])[0]), g * dist, rel_tol=1e-12)
+
+
+@FAST
+@given(
+    u=st.lists(st.tuples(finite_or_not | st.sampled_from([0.0, -0.0, 1e151, -1e300]), finite_or_not | st.sampled_from([0.0, -0.0])),
+               min_size=0, max_size=32),
+    v_max=st.floats(min_value=1e-3, max_value=100.0),
+)
+def test_saturate_row_by_row_is_the_vectorised_saturation_bit_for_bit(u, v_max):
+    from licm_swarm.geometry import SMALL_BATCH, saturate_vectorised
+
+    a = np.array(u, dtype=float).reshape(-1, 2)
+    assert len(a) <= SMALL_BATCH
+    small, wide = saturate(a, v_max), saturate_vectorised(a, v_max)
+    assert small.shape == wide.shape and small.dtype == wide.dtype and small.tobytes() == wide.tobytes()
+
+
+def _stop_scenario(law: str):
+    from licm_swarm.scenarios import resolve
+
+    # obstacles on and around the target, so that the goal really moves (and moves by different amounts)
+    obstacles = "[[50.0, 50.0], [50.6, 50.3], [49.2, 50.9], [51.5, 48.8]]"
+    return resolve("hexagon", overrides=[f"control.law={law}", f"environment.obstacles={obstacles}", "environment.target=[50.0, 50.0]",
+                                         "stop.arrival_tolerance=0.3", "stop.formation_tolerance=2.0"])
+
+
+@FAST
+@given(law=st.sampled_from(["licm", "paper"]), r=st.floats(min_value=0.0, max_value=6.0), theta=angle,
+       spread=st.floats(min_value=0.0, max_value=1.5), dead=st.integers(0, 5), seed=st.integers(0, 2**31))
+def test_the_stop_rule_is_stop_reached_at_the_leaders_goal(law, r, theta, spread, dead, seed):
+    from licm_swarm.formation import Formation
+    from licm_swarm.geometry import leader_goal, stop_reached, stop_rule
+
+    sc = _stop_scenario(law)
+    form = Formation.from_scenario(sc)
+    rng = np.random.default_rng(seed)
+    leader = form.leader
+    # the formation in its slots around the leader, a little off; the leader r from the target
+    q = form.target + np.array([r * math.cos(theta), r * math.sin(theta)]) + (form.offsets - form.offsets[leader])
+    q = q + rng.normal(0.0, spread, q.shape)
+    q[leader] = form.target + np.array([r * math.cos(theta), r * math.sin(theta)])
+    alive = np.ones(form.n, dtype=bool)
+    if dead:
+        alive[(leader + dead) % form.n] = False  # a body: a source of its own near the formation
+    stop = sc.stop
+    goal = leader_goal(sc, form, q, alive, leader)
+    expected = stop_reached(q, form, leader, alive, stop.arrival_tolerance, stop.formation_tolerance, goal)
+    assert stop_rule(sc, form, q, alive, leader) == expected
+
+
+def test_the_stop_rules_shortcut_is_taken_and_both_answers_happen():
+    """The property above is not empty: arrivals and non-arrivals both occur near the target, and
+    far from it the goal is not worked out at all."""
+    from unittest import mock
+
+    from licm_swarm import geometry
+    from licm_swarm.formation import Formation
+
+    sc = _stop_scenario("licm")
+    form = Formation.from_scenario(sc)
+    at_target = form.target + (form.offsets - form.offsets[form.leader])  # the leader senses the obstacles there
+    goal = geometry.leader_goal(sc, form, at_target, np.ones(form.n, bool), form.leader)
+    assert np.linalg.norm(goal - form.target) > 0.3  # the obstacle on the target moves the goal
+    settled = goal + (form.offsets - form.offsets[form.leader])
+    assert geometry.stop_rule(sc, form, settled, np.ones(form.n, bool), form.leader)
+    assert not geometry.stop_rule(sc, form, settled + 0.5, np.ones(form.n, bool), form.leader)
+    with mock.patch.object(geometry, "leader_goal", side_effect=AssertionError("worked out far from the target")):
+        assert not geometry.stop_rule(sc, form, settled + 10.0, np.ones(form.n, bool), form.leader)
