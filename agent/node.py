@@ -342,10 +342,9 @@ def tune_process(env: Mapping[str, str] | None = None) -> dict[str, object]:
       frees up, with the same share of the CPU.  Choosing it needs no privilege.
     - ``LICM_AGENT_NICE=K`` (opt-in, :func:`lower_priority`) adds K to the nice value.
 
-    Measured (lockstep polygon on the 2-core development machine, ``python -m
-    licm_swarm.bench.profile``): at 100 agents (router) 39.5 -> 55.3 ticks/s and CPU per agent
-    per tick 0.36 -> 0.24 ms (either part alone: 46.4 and 45.0 ticks/s); at 24 agents the
-    lockstep / floor ratio 0.56 -> 0.64; at 6 agents no change."""
+    Measured (lockstep polygon on the 2-core development machine, ``up`` with and without it
+    alternating, four pairs, medians): 40 -> 48.5 ticks/s at 100 agents (router), 270 -> 318 at 24,
+    750 -> 798 at 6; CPU per agent per tick 0.36 -> 0.24-0.30 ms at 100."""
     env = os.environ if env is None else env
     asked = asked_tuning(env)
     applied: dict[str, object] = {**asked, "nice": 0}
