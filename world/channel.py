@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import operator
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -22,21 +22,36 @@ if TYPE_CHECKING:
     from licm_swarm.config import FaultConfig
 
 
-@dataclass(frozen=True)
 class Broadcast:
-    """A pose broadcast as the relay received it (0-based sender index)."""
+    """A pose broadcast as the relay received it (0-based sender index); not to be changed once made.
 
-    sender: int
-    tick: int
-    seq: int
-    q: tuple[float, float]
-    # made once, when the relay gets the broadcast, for every rx that carries it (up to N - 1 per tick)
-    wire_row: list = field(init=False, repr=False, compare=False)  # [sender id (1-based), tick, seq, x, y], as an rx lists it
-    link: tuple[int, int] = field(init=False, repr=False, compare=False)  # (sender, tick): what a receipt confirms
+    A plain slotted class, not a frozen dataclass: the world makes one per agent per tick on the
+    critical part of its tick, and a frozen dataclass's ``__init__`` costs four times as much
+    (0.87 against 0.22 us).  Equality and hashing are over (sender, tick, seq, q), as a frozen
+    dataclass's would be."""
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "wire_row", [self.sender + 1, self.tick, self.seq, self.q[0], self.q[1]])
-        object.__setattr__(self, "link", (self.sender, self.tick))
+    __slots__ = ("sender", "tick", "seq", "q", "wire_row", "link")
+
+    def __init__(self, sender: int, tick: int, seq: int, q: tuple[float, float]) -> None:
+        self.sender = sender
+        self.tick = tick
+        self.seq = seq
+        self.q = q
+        # made once, when the relay gets the broadcast, for every rx that carries it (up to N - 1 per tick)
+        self.wire_row = [sender + 1, tick, seq, q[0], q[1]]  # [sender id (1-based), tick, seq, x, y], as an rx lists it
+        self.link = (sender, tick)  # what a receipt confirms
+
+    def _key(self) -> tuple[int, int, int, tuple[float, float]]:
+        return (self.sender, self.tick, self.seq, self.q)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Broadcast) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return f"Broadcast(sender={self.sender}, tick={self.tick}, seq={self.seq}, q={self.q})"
 
 
 @dataclass(frozen=True)
