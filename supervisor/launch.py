@@ -373,6 +373,7 @@ class Supervisor:
                             every_ticks=max(1, round(2.0 * clock.rate_hz)) if clock.mode == "realtime" else 100)
         final_tick, reason, status = None, "unknown", {}
         world_gone_at = None
+        up_now = set(self.watch.tokens)  # the tokens up as the run starts (the callbacks keep watch.tokens)
         try:
             while True:
                 if world_gone_at is not None and time.monotonic() - world_gone_at > 2.0:
@@ -426,6 +427,11 @@ class Supervisor:
                         self.faults.restart_now(extra["rejoin"], held if isinstance(held, int) else writer.last_tick or 0)
                 elif kind == "token":
                     event = json.loads(payload)
+                    # membership changes only: a token's arrival still queued from the start-up, or a
+                    # liveliness sample delivered twice (history and live), is not an agent coming up
+                    if (event["key"] in up_now) == event["up"]:
+                        continue
+                    (up_now.add if event["up"] else up_now.discard)(event["key"])
                     agent = self.intake.token(event["key"], event["up"])
                     if agent is not None:
                         self._detected("agent_up" if event["up"] else "agent_down", "supervisor", {"agent": agent, "wall": event["wall"]})
