@@ -170,7 +170,8 @@ class TelemetryBatch:
     A message costs the world's put, Zenoh's threads on both ends and the supervisor's wake-up -
     at 6 agents more CPU than the tick's telemetry itself, on the cores the agents need.  A tick's
     map waits for at most ``max_ticks`` ticks or ``max_wait_s`` since the last message, whichever
-    comes first, so at slow rates (realtime at 20-50 Hz) every tick still goes out alone; the ticks
+    comes first (the realtime clock waits at most half a period: at its usual rates every tick
+    goes out alone); the ticks
     in ``urgent`` (around a process fault, which the supervisor carries out when it sees the
     tick) go out at once.  :meth:`flush` sends what waits (before any status, so the supervisor
     sees the ticks before what follows them).
@@ -242,7 +243,10 @@ class World:
         self.pub_rx: list[Any] = []
         self.pub_tel: Any = None
         self.pub_status: Any = None
-        self.telemetry = TelemetryBatch(lambda payload: self.pub_tel.put(payload), urgent_ticks(scenario.faults))
+        # realtime: a tick waits at most half a period (at 20-50 Hz every tick goes alone: the live view keeps up)
+        clock = scenario.clock
+        wait_s = 0.02 if clock.mode == "lockstep" else min(0.02, 0.5 / clock.rate_hz)
+        self.telemetry = TelemetryBatch(lambda payload: self.pub_tel.put(payload), urgent_ticks(scenario.faults), max_wait_s=wait_s)
 
     @property
     def alive(self) -> np.ndarray:

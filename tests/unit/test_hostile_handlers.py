@@ -202,6 +202,12 @@ def test_the_world_batches_telemetry_but_never_past_its_limits_nor_around_a_proc
     batch.flush()
     batch.flush()  # nothing waits: nothing is sent
     assert sent[3:] == [[9, 10], [49, 50], [51]]
+    # the world's own batch: 20 ms under lockstep, at most half a period under the realtime clock
+    assert square_world().telemetry.max_wait_s == 0.02
+    def realtime(hz: int) -> World:
+        return World(resolve(shape="square", overrides=["clock.mode=realtime", f"clock.rate_hz={hz}"]), "unit", Endpoints())
+
+    assert realtime(50).telemetry.max_wait_s == 0.01 and realtime(10).telemetry.max_wait_s == 0.02
     faults = [FaultConfig(kind="crash", target=2, start=100, restart_after=30), FaultConfig(kind="freeze", target=1, start=10, end=20),
               FaultConfig(kind="loss", p=0.5, start=300, end=400)]
     ticks = urgent_ticks(faults)
