@@ -381,7 +381,7 @@ TELEMETRY_GRIDS: tuple[TelemetryGrid, ...] = (
     TelemetryGrid("late_broadcasts", "<i8", "N", False, "broadcasts lost because their command came late"),
 )
 
-# the other fields of a telemetry message: name -> (encoding, meaning)
+# the other fields of a tick's telemetry map: name -> (encoding, meaning)
 TELEMETRY_SCALARS: dict[str, tuple[str, str]] = {
     "v": ("int", "schema version, 1"),
     "kind": ("str", '"telemetry"'),
@@ -396,7 +396,7 @@ TELEMETRY_SCALARS: dict[str, tuple[str, str]] = {
 
 
 def telemetry_fields() -> dict[str, str]:
-    """Every field of a telemetry message -> its encoding (what docs/protocol.md must list)."""
+    """Every field of a tick's telemetry map -> its encoding (what docs/protocol.md must list)."""
     out = {name: enc for name, (enc, _) in TELEMETRY_SCALARS.items()}
     out.update({g.name: g.encoding for g in TELEMETRY_GRIDS})
     return out
@@ -408,7 +408,8 @@ TELEMETRY_LINKS = tuple(g for g in TELEMETRY_GRIDS if not g.record)
 
 def encode_telemetry(k: int, n: int, leader: int, grids: dict[str, bytes], late: list[int], tick_s: float,
                      world_rejects: int, agent_rejects: int) -> bytes:
-    """One telemetry message; ``grids`` holds the bytes of every :data:`TELEMETRY_GRIDS` field."""
+    """One tick's telemetry map (:func:`telemetry_message` puts one or more in a message); ``grids``
+    holds the bytes of every :data:`TELEMETRY_GRIDS` field."""
     data: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": "telemetry", "k": k, "n": n, "leader": leader}
     for g in TELEMETRY_GRIDS:
         data[g.name] = grids[g.name]
