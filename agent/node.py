@@ -347,7 +347,7 @@ def tune_process(env: Mapping[str, str] | None = None) -> dict[str, object]:
     750 -> 798 at 6; CPU per agent per tick 0.36 -> 0.24-0.30 ms at 100."""
     env = os.environ if env is None else env
     asked = asked_tuning(env)
-    applied: dict[str, object] = {**asked, "nice": 0}
+    applied: dict[str, object] = dict(asked)
     if asked["zenoh_runtime"] == "single worker":
         os.environ["ZENOH_RUNTIME"] = SINGLE_WORKER_RUNTIME  # read by Zenoh when its first runtime starts
     elif asked["zenoh_runtime"] not in ("zenoh", "ZENOH_RUNTIME"):

@@ -429,19 +429,16 @@ class Intake:
         except wire.Reject as rej:
             self.rejects[rej.reason] += 1
             return []
-        taken = []
-        for frame in frames:
-            tel = self._take(frame)
-            if tel is not None:
-                taken.append(tel)
-        return taken
+        return [tel for tel in map(self._take, frames) if tel is not None]
 
     def telemetry(self, frame: bytes) -> Telemetry | None:
         """One tick's telemetry map (encoded), if it is taken."""
+        tel: Telemetry | wire.Reject
         try:
-            return self._take(decode_telemetry(frame, self.n))
+            tel = decode_telemetry(frame, self.n)
         except wire.Reject as rej:
-            return self._take(rej)
+            tel = rej
+        return self._take(tel)
 
     def _take(self, tel: Telemetry | wire.Reject) -> Telemetry | None:
         if isinstance(tel, wire.Reject):
