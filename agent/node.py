@@ -66,7 +66,10 @@ class AgentBrain:
         self.stale_after = scenario.channel.stale_after
         self.neighbours = [int(j) for j in form.neighbours[self.i]]
         # d_j - d_i per consensus neighbour, as the batch path computes it
-        self.offset_diff = {j: tuple((form.offsets[j] - form.offsets[self.i]).tolist()) for j in self.neighbours}
+        self.offset_diff: dict[int, tuple[float, float]] = {}
+        for j in self.neighbours:
+            dx, dy = (form.offsets[j] - form.offsets[self.i]).tolist()
+            self.offset_diff[j] = (dx, dy)
         self.target = tuple(form.target.tolist())
         self.failover = scenario.agents.failover
         self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
