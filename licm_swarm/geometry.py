@@ -80,9 +80,20 @@ def saturate_one(ux: float, uy: float, v_max: float) -> tuple[float, float]:
 
 
 def update_heading(heading: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Direction of motion where the agent moves, else the previous heading."""
+    """Direction of motion where the agent moves, else the previous heading.
+
+    With the C library's ``atan2`` (:func:`math.atan2`), not numpy's: numpy picks an arctan2 by
+    the CPU's instruction sets, and its vectorised one (AVX-512) differs from the scalar one in the
+    last bit now and then - the headings, and every digest of a run, would depend on the machine."""
+    if len(u) <= SMALL_BATCH:  # the same test and the same atan2, row by row
+        atan2 = math.atan2
+        return np.array([atan2(y, x) if abs(x) + abs(y) > 1e-12 else h for (x, y), h in zip(u.tolist(), heading.tolist())],
+                        dtype=float)
     moving = (np.abs(u[:, 0]) + np.abs(u[:, 1])) > 1e-12
-    return np.where(moving, np.arctan2(u[:, 1], u[:, 0]), heading)
+    out = heading.astype(float, copy=True)
+    if moving.any():
+        out[moving] = list(map(math.atan2, u[moving, 1].tolist(), u[moving, 0].tolist()))
+    return out
 
 
 # --- the goal clear of obstacles -------------------------------------------------------------

@@ -46,9 +46,10 @@ def _rotate(points: np.ndarray, angle: float) -> np.ndarray:
 def _polygon(n: int, spacing: float) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """Regular n-gon with side ``spacing``; the leader (last index) at the front vertex (+x)."""
     radius = spacing / (2.0 * math.sin(math.pi / n))
-    k = (np.arange(n) + 1) % n  # agent n-1 -> vertex 0 at angle 0 (front)
-    angles = 2.0 * math.pi * k / n
-    pts = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    # agent n-1 -> vertex 0 at angle 0 (front); the C library's cos and sin (numpy's depend on the
+    # CPU: the same scenario must make the same offsets on every machine)
+    angles = [2.0 * math.pi * ((i + 1) % n) / n for i in range(n)]
+    pts = radius * np.array([[math.cos(a), math.sin(a)] for a in angles]).reshape(n, 2)
     edges = [(i, (i + 1) % n) for i in range(n)] if n > 2 else [(0, 1)]
     return pts, edges
 

@@ -3,7 +3,10 @@
 The digests (``tests/e2e/digests.json``) were made from the code as it was before issue 13's
 refactoring; they cover ``trajectory.csv``, ``links.csv``, every array of ``trajectory.npz`` and
 ``links.npz``, ``events.jsonl`` without its wall times and process ids, and ``metrics.json``
-without its wall-clock, timing and process fields. Regenerate them (only when an output is meant
+without its wall-clock, timing and process fields. The headings alone were regenerated once, when
+they moved from numpy's arctan2 (chosen by the CPU's instruction sets: the stored headings differed
+in the last bit from a fresh machine's, whose numpy agreed with the C library) to the C library's atan2;
+every other digest is the one made before the refactoring. Regenerate them (only when an output is meant
 to change) with ``./run python -m tests.e2e.test_digests --write``.
 """
 

@@ -225,3 +225,22 @@ def test_the_stop_rules_shortcut_is_taken_and_both_answers_happen():
     assert not geometry.stop_rule(sc, form, settled + 0.5, np.ones(form.n, bool), form.leader)
     with mock.patch.object(geometry, "leader_goal", side_effect=AssertionError("worked out far from the target")):
         assert not geometry.stop_rule(sc, form, settled + 10.0, np.ones(form.n, bool), form.leader)
+
+
+@FAST
+@given(
+    u=st.lists(st.tuples(finite_or_not | st.sampled_from([0.0, -0.0, 1e-13, 5e-13]), finite_or_not | st.sampled_from([0.0, -0.0, 1e-13])),
+               min_size=0, max_size=80),
+    seed=st.integers(0, 2**31),
+)
+def test_headings_are_the_c_librarys_atan2_of_the_moving_rows_on_both_paths(u, seed):
+    # numpy's arctan2 is chosen by the CPU (its AVX-512 one differs in the last bit): headings are
+    # math.atan2 row by row, the same on every machine, whether the batch is small or not
+    from licm_swarm.geometry import update_heading
+
+    a = np.array(u, dtype=float).reshape(-1, 2)
+    before = np.random.default_rng(seed).uniform(-math.pi, math.pi, len(a))
+    got = update_heading(before, a)
+    want = [math.atan2(y, x) if abs(x) + abs(y) > 1e-12 else h for (x, y), h in zip(a.tolist(), before.tolist())]
+    assert got.dtype == np.float64 and got.shape == (len(a),)
+    assert got.tobytes() == np.array(want, dtype=float).tobytes()
