@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -420,9 +420,10 @@ def _repulsion_one(qx: float, qy: float, sources: list, action_range: float, k_r
     return fx, fy
 
 
-@dataclass(frozen=True)
-class SrmOne:
-    """:class:`SrmState` of one agent in plain Python numbers (the agent process's own state)."""
+class SrmOne(NamedTuple):
+    """:class:`SrmState` of one agent in plain Python numbers (the agent process's own state).
+    Named tuples, not frozen dataclasses, for this and :class:`OneCommand`: the agent makes one of
+    each per tick, and a frozen dataclass's ``__init__`` costs five times as much (2.2 against 0.4 us)."""
 
     stuck: int = 0
     hold: int = 0
@@ -443,8 +444,7 @@ class SrmOne:
                         np.array([self.anchor]), np.array([self.age], dtype=np.int64), np.array([self.repelled]))
 
 
-@dataclass(frozen=True)
-class OneCommand:
+class OneCommand(NamedTuple):
     """The outputs of :func:`licm_commands` for one agent, in plain Python numbers."""
 
     u: tuple[float, float]

@@ -251,15 +251,19 @@ def encode(msg: _Msg) -> bytes:
 _packers = threading.local()  # a Packer per thread (a Packer is not thread-safe; several Zenoh threads encode)
 
 
-def encode_raw(data: dict[str, Any]) -> bytes:
-    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path).
-    With this thread's own Packer: ``msgpack.packb`` builds a Packer per call, a quarter of the cost
+def _packer() -> msgpack.Packer:
+    """This thread's own Packer: ``msgpack.packb`` builds a Packer per call, a quarter of the cost
     of packing a small message."""
     try:
-        packer = _packers.packer
+        return _packers.packer
     except AttributeError:
         packer = _packers.packer = msgpack.Packer(use_bin_type=True)
-    return packer.pack(data)
+        return packer
+
+
+def encode_raw(data: dict[str, Any]) -> bytes:
+    """Pack a plain mapping (telemetry and status, which are not validated by the receivers' hot path)."""
+    return _packer().pack(data)
 
 
 # typed encoders: the one place a message is built (the pydantic models above are their schema;
@@ -274,6 +278,22 @@ def encode_state(agent: int, k: int, q: tuple[float, float] | list[float], obs: 
 def encode_rx(agent: int, k: int, q: list[float], obs: list[Any], poses: list[Any]) -> bytes:
     """:class:`RxMsg`: world -> agent, once per tick; ``poses`` rows are [sender, tick, seq, x, y]."""
     return encode_raw({"v": SCHEMA_VERSION, "kind": "rx", "id": agent, "k": k, "q": q, "obs": obs, "poses": poses})
+
+
+def pack_row(row: list[Any]) -> bytes:
+    """One value packed on its own: a pose row [sender, tick, seq, x, y] is packed once per tick and
+    spliced into every rx that carries it (up to N - 1) by :func:`encode_rx_rows`."""
+    return _packer().pack(row)
+
+
+def encode_rx_rows(agent: int, k: int, q: list[float], obs: list[Any], rows: list[bytes]) -> bytes:
+    """:func:`encode_rx` with the pose rows already packed (:func:`pack_row`): the same bytes.  A
+    msgpack array is its header followed by its packed items, and ``poses`` is the map's last
+    field, so the map packed with an empty list (whose last byte is that empty array) is cut there
+    and the header of ``len(rows)`` and the rows follow."""
+    packer = _packer()
+    head = packer.pack({"v": SCHEMA_VERSION, "kind": "rx", "id": agent, "k": k, "q": q, "obs": obs, "poses": []})
+    return b"".join((head[:-1], packer.pack_array_header(len(rows)), *rows))
 
 
 def pose_map(agent: int, k: int, seq: int, q: tuple[float, float] | list[float], t: float) -> dict[str, Any]:

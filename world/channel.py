@@ -9,6 +9,7 @@ order (sender, then receiver), so the same run draws the same losses.
 
 from __future__ import annotations
 
+import math
 import operator
 from collections import defaultdict
 from dataclasses import dataclass
@@ -30,16 +31,17 @@ class Broadcast:
     (0.87 against 0.22 us).  Equality and hashing are over (sender, tick, seq, q), as a frozen
     dataclass's would be."""
 
-    __slots__ = ("sender", "tick", "seq", "q", "wire_row", "link")
+    __slots__ = ("sender", "tick", "seq", "q", "packed_row", "link")
 
-    def __init__(self, sender: int, tick: int, seq: int, q: tuple[float, float]) -> None:
+    def __init__(self, sender: int, tick: int, seq: int, q: tuple[float, float], packed_row: bytes = b"") -> None:
         self.sender = sender
         self.tick = tick
         self.seq = seq
         self.q = q
-        # made once, when the relay gets the broadcast, for every rx that carries it (up to N - 1 per tick)
-        self.wire_row = [sender + 1, tick, seq, q[0], q[1]]  # [sender id (1-based), tick, seq, x, y], as an rx lists it
         self.link = (sender, tick)  # what a receipt confirms
+        # the world's encoding of the row an rx lists for it, made once for every rx that carries it
+        # (up to N - 1 per tick); opaque here
+        self.packed_row = packed_row
 
     def _key(self) -> tuple[int, int, int, tuple[float, float]]:
         return (self.sender, self.tick, self.seq, self.q)
@@ -62,6 +64,9 @@ class TransmitResult:
     sent: np.ndarray  # (N, N) bool: the relay got the sender's broadcast and the receiver was in range
     dropped: np.ndarray  # (N, N) bool: the channel dropped the broadcast (injected loss)
     passed: np.ndarray  # (N, N) bool: scheduled for delivery
+
+
+SMALL_CHANNEL = 12  # up to this many agents an ideal tick is scheduled in plain Python (numpy's per-call cost dominates; even at 16)
 
 
 def in_range_matrix(q: np.ndarray, alive: np.ndarray, rho_com: float) -> np.ndarray:
@@ -87,6 +92,7 @@ class Channel:
         self.n = n
         self.rng = np.random.default_rng([seed, 0x5A1D])
         self._pending: dict[int, list[tuple[list[int], list[Broadcast]]]] = defaultdict(list)
+        self._checked: tuple[object, object, int | None] = (None, None, None)  # (loss, delay, their one delay if ideal)
 
     def transmit(
         self,
@@ -103,6 +109,9 @@ class Channel:
         ``loss`` (N, N) drop probabilities and ``delay`` (N, N) non-negative integer delays in
         ticks, per directed link, as the fault schedule sets them for this tick.
         """
+        uniform = self._uniform_delay(loss, delay)
+        if uniform is not None and self.n <= SMALL_CHANNEL:
+            return self._transmit_small(tick, broadcasts, q_true, alive, rho_com, uniform)
         in_range = in_range_matrix(q_true, alive, rho_com)
         sent = np.zeros((self.n, self.n), dtype=bool)
         if broadcasts:  # the rows of the senders heard, in one assignment
@@ -128,6 +137,54 @@ class Channel:
                     self._pending[tick + d].append((np.bincount(receivers[rows], minlength=self.n).tolist(),
                                                     [items[j] for j in rows.tolist()]))
         return TransmitResult(in_range, sent, dropped, passed)
+
+    def _uniform_delay(self, loss: np.ndarray, delay: np.ndarray) -> int | None:
+        """The one delay of every link when nothing is lost, else None (checked once per pair of
+        arrays: the link conditions hand out the same two arrays every tick when they are constant)."""
+        if loss is not self._checked[0] or delay is not self._checked[1]:
+            ideal = not loss.any() and delay.size > 0 and delay.min() == delay.max()
+            self._checked = (loss, delay, int(delay.flat[0]) if ideal else None)
+        return self._checked[2]
+
+    def _transmit_small(self, tick: int, broadcasts: list[Broadcast], q_true: np.ndarray, alive: np.ndarray, rho_com: float,
+                        after: int) -> TransmitResult:
+        """:meth:`transmit` without loss and with one delay for all, in plain Python: the same range
+        test (``sqrt(dx * dx + dy * dy)``, :func:`norm2` operation for operation), the same schedule (receiver
+        by receiver, senders ascending) and the same grids (a test holds the two paths equal)."""
+        n = self.n
+        q = q_true.tolist()
+        live = alive.tolist()
+        in_range = bytearray(n * n)
+        sqrt = math.sqrt
+        for s in range(n):
+            if not live[s]:
+                continue
+            sx, sy = q[s]
+            for r in range(s + 1, n):
+                if live[r]:
+                    rx, ry = q[r]
+                    dx, dy = sx - rx, sy - ry
+                    # norm_one written out (the distance is symmetric to the bit: -d squares to d*d)
+                    if sqrt(dx * dx + dy * dy) <= rho_com:
+                        in_range[s * n + r] = in_range[r * n + s] = 1
+        sent = bytearray(n * n)
+        by_sender: dict[int, Broadcast] = {}
+        for b in broadcasts:
+            by_sender[b.sender] = b
+            row = b.sender * n
+            sent[row:row + n] = in_range[row:row + n]
+        counts = [0] * n
+        items = []
+        for r in range(n):
+            for s in range(n):
+                if sent[s * n + r]:
+                    items.append(by_sender[s])
+                    counts[r] += 1
+        if items:
+            self._pending[tick + after].append((counts, items))
+        grid = np.frombuffer(bytes(sent), dtype=np.bool_).reshape(n, n)
+        return TransmitResult(np.frombuffer(bytes(in_range), dtype=np.bool_).reshape(n, n), grid,
+                              np.zeros((n, n), dtype=bool), grid)
 
     def due(self, tick: int) -> dict[int, list[Broadcast]]:
         """Broadcasts to deliver with the rx messages of ``tick``: receiver -> list sorted by sender."""

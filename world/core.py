@@ -22,6 +22,7 @@ closed one.
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
 from collections import Counter
@@ -75,6 +76,12 @@ class OpenTick:
     due: dict[int, list[Broadcast]]
     t0: float  # monotonic time the tick opened
     given: dict | None = None
+
+
+def relayed(sender: int, tick: int, seq: int, q: tuple[float, float]) -> Broadcast:
+    """A broadcast as the relay got it, with the row every rx that carries it lists
+    ([sender id, tick, seq, x, y]) packed once (:func:`wire.encode_rx_rows` splices it in)."""
+    return Broadcast(sender, tick, seq, q, wire.pack_row([sender + 1, tick, seq, q[0], q[1]]))
 
 
 def receipt(given: tuple, refused: list[int], receiver: int, senders: list, receivers: list, ticks: list) -> None:
@@ -239,8 +246,10 @@ class WorldCore:
             return out
         if len(live) * len(sources) <= 256:  # a few agents and obstacles: plain floats, the same operations
             points = sources.tolist()
+            sqrt = math.sqrt
             for a, (x, y) in zip(live.tolist(), self.q[live].tolist()):
-                out[a] = [p for p in points if geometry.norm_one(x - p[0], y - p[1]) <= r]
+                # geometry.norm_one written out: a call per pair costs more than the test
+                out[a] = [p for p in points if sqrt((x - p[0]) * (x - p[0]) + (y - p[1]) * (y - p[1])) <= r]
             return out
         if len(live) * len(sources) <= 200_000:
             close = geometry.within_range(self.q[live][:, None, :], sources[None, :, :], r)
@@ -263,7 +272,7 @@ class WorldCore:
 
     def first_poses(self, poses: dict[int, Any]) -> list[Broadcast]:
         """Tick 0: the agents' ``pose(0)`` answers (id -> message) are the first broadcasts."""
-        self.broadcasts = [Broadcast(a - 1, m.k, m.seq, m.q) for a, m in sorted(poses.items())]
+        self.broadcasts = [relayed(a - 1, m.k, m.seq, (m.q[0], m.q[1])) for a, m in sorted(poses.items())]
         return self.broadcasts
 
     def sequence_gaps(self, broadcasts: list[Broadcast]) -> tuple[np.ndarray, list[Broadcast]]:
@@ -308,11 +317,11 @@ class WorldCore:
         sensed = self.sensed_obstacles(alive, bodies)
         given: dict[int, tuple] = {}
         q = self.q.tolist()
-        encode_rx = wire.encode_rx
+        encode_rx = wire.encode_rx_rows
         for i in np.flatnonzero(alive).tolist():
             items = due.get(i, ())
             given[i] = tuple([b.link for b in items])
-            send(i, encode_rx(i + 1, tick, q[i], sensed[i], [b.wire_row for b in items]))
+            send(i, encode_rx(i + 1, tick, q[i], sensed[i], [b.packed_row for b in items]))
         return given
 
     # -- commands --------------------------------------------------------------------------------
@@ -423,7 +432,7 @@ class WorldCore:
         # `applied`, so the saturation is not computed twice (the same operations, the same numbers)
         self.q = self.q + lim.dt * applied
         # each command carried its agent's broadcast for the next tick
-        self.broadcasts = [Broadcast(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items())
+        self.broadcasts = [relayed(a - 1, tick + 1, m.next[0], (m.next[1], m.next[2])) for a, m in sorted(cmds.items())
                            if m.next is not None]
         self.tick = tick + 1
         if geometry.stop_rule(sc, self.form, self.q, alive, leader):

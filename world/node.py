@@ -92,6 +92,7 @@ class Inbox:
         self.dead: set[int] = set()  # ids whose liveliness token is gone: never waited for
         self.late_cmds: list = []  # commands that came after their tick: accounted, not applied
         self.stopping = False  # a stop request ends any wait at once
+        self.uplinks: dict[str, tuple[int, str]] = {}  # valid uplink keys seen -> (agent, kind): parsed once
 
     def open(self, kind: str, tick: int, expected: set[int]) -> None:
         with self.cond:
@@ -110,10 +111,15 @@ class Inbox:
             self.rejects[reason] += 1
 
     def offer(self, sample: zenoh.Sample) -> None:
-        parsed = self.keys.parse_agent_key(str(sample.key_expr), self.n)
-        if parsed is None or parsed[1] not in ("cmd", "pose"):
-            self.reject("bad_key")
-            return
+        key = str(sample.key_expr)
+        parsed = self.uplinks.get(key)
+        if parsed is None:
+            parsed = self.keys.parse_agent_key(key, self.n)
+            if parsed is None or parsed[1] not in ("cmd", "pose"):
+                self.reject("bad_key")
+                return
+            if len(self.uplinks) < 2 * (self.n or 0):  # only the run's own keys: at most two per agent
+                self.uplinks[key] = parsed
         agent, kind = parsed
         try:
             if kind == "cmd":  # every tick: the hand-written decoder, equal to the model

@@ -414,3 +414,44 @@ def test_burst_acts_only_inside_its_window():
     inside = np.array(inside)
     assert set(np.unique(inside).tolist()) <= {0.0, 1.0}  # good state lossless, bad state certain
     assert 0.3 < inside[:, ~np.eye(n, dtype=bool)].mean() < 0.7
+
+
+# ------------------------------------------------------------------------------------------
+# the plain-Python schedule of small ideal ticks equals numpy's
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_small_ideal_transmit_equals_the_numpy_path(seed, monkeypatch):
+    from licm_swarm.world import channel as channel_module
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, channel_module.SMALL_CHANNEL + 1))
+    q = rng.uniform(0.0, 6.0, size=(n, 2))
+    if n > 2 and seed % 3 == 0:
+        q[1] = q[0] + [2.5, 0.0]  # exactly on the boundary of rho_com
+    alive = rng.random(n) < 0.8
+    heard = [b for b in everyone(q, 7) if alive[b.sender] and rng.random() < 0.9]
+    after = int(rng.integers(0, 3))
+    delay = np.full((n, n), after, dtype=np.int64)
+    small, big = Channel(n, seed), Channel(n, seed)
+    got = small.transmit(7, heard, q, alive, 2.5, zeros(n), delay)
+    monkeypatch.setattr(channel_module, "SMALL_CHANNEL", 0)
+    want = big.transmit(7, heard, q, alive, 2.5, zeros(n), delay)
+    for name in ("in_range", "sent", "dropped", "passed"):
+        assert getattr(got, name).dtype == getattr(want, name).dtype == np.bool_
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+    assert small.due(7 + after) == big.due(7 + after)
+    assert not small.due(7 + after + 1) and not small._pending
+
+
+def test_the_small_path_is_taken_only_for_an_ideal_uniform_channel():
+    n = 4
+    q = np.zeros((n, 2))
+    ch = Channel(n, 0)
+    assert ch._uniform_delay(zeros(n), np.full((n, n), 2, dtype=np.int64)) == 2
+    assert ch._uniform_delay(np.full((n, n), 0.1), no_delay(n)) is None  # loss: draws
+    jitter = no_delay(n)
+    jitter[0, 1] = 1
+    assert ch._uniform_delay(zeros(n), jitter) is None  # several due ticks
+    res = ch.transmit(0, everyone(q), q, np.ones(n, dtype=bool), 1.0, np.full((n, n), 1.0), no_delay(n))
+    assert res.dropped.sum() == n * (n - 1)  # the lossy path ran: every link dropped

@@ -449,3 +449,13 @@ def _doc_telemetry_table() -> dict[str, str]:
 
 def test_protocol_doc_names_every_telemetry_field_and_its_encoding():
     assert _doc_telemetry_table() == wire.telemetry_fields()
+
+
+@pytest.mark.parametrize("rows", [0, 1, 15, 16, 17, 300, 70_000])
+def test_an_rx_spliced_from_packed_rows_is_the_same_bytes(rows):
+    # fixarray (< 16 rows), array16 and array32 headers; ids and ticks of every msgpack int width
+    poses = [[1 + r % 999, r * 37 % (1 << 40), r * 1001, r / 7, -r * 1e-3] for r in range(rows)]
+    for agent, k in ((1, 0), (99, 300), (999, 1 << 33)):
+        q, obs = [0.25, -1e300], [[1.0, 2.0], [3.5, -4.0]]
+        spliced = wire.encode_rx_rows(agent, k, q, obs, [wire.pack_row(p) for p in poses])
+        assert spliced == wire.encode_rx(agent, k, q, obs, poses)

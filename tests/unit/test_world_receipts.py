@@ -8,8 +8,7 @@ import numpy as np
 
 from licm_swarm import wire
 from licm_swarm.scenarios import resolve
-from licm_swarm.world.channel import Broadcast
-from licm_swarm.world.core import WorldCore
+from licm_swarm.world.core import WorldCore, relayed
 from licm_swarm.world.node import Inbox
 
 from .test_agent_node import _Sample
@@ -30,8 +29,8 @@ def given_at_10() -> dict[int, tuple]:
     # receiver 1 got 0's of tick 10; receiver 2 got nothing - as WorldCore.rx_messages returns it
     w = world()
     sent: dict[int, bytes] = {}
-    due = {0: [Broadcast(1, 10, 11, (0.0, 0.0)), Broadcast(2, 7, 8, (1.0, 1.0)), Broadcast(2, 9, 10, (1.0, 1.5))],
-           1: [Broadcast(0, 10, 11, (2.0, 2.0))]}
+    due = {0: [relayed(1, 10, 11, (0.0, 0.0)), relayed(2, 7, 8, (1.0, 1.0)), relayed(2, 9, 10, (1.0, 1.5))],
+           1: [relayed(0, 10, 11, (2.0, 2.0))]}
     given = w.rx_messages(10, w.alive, np.array([], dtype=np.int64), due, sent.__setitem__)
     assert given == {0: ((1, 10), (2, 7), (2, 9)), 1: ((0, 10),), 2: ()}
     rows = [wire.decode_rx(sent[i], i + 1).poses for i in range(3)]
