@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from licm_swarm import geometry, wire
 from licm_swarm.config import Scenario, scenario_to_dict
@@ -261,10 +260,10 @@ class RunWriter:
         self.scenario = scenario
         self.mode = mode
         self.form = Formation.from_scenario(scenario)
-        self._obstacle_tree = cKDTree(self.form.obstacles) if len(self.form.obstacles) else None
         n, m = self.form.n, len(self.form.obstacles)
         # geometry.proximity's own choice: brute force for a few agents, k-d trees beyond
         self._vectorised_contacts = geometry.brute_force_contacts(n, m)
+        self._obstacle_tree: Any = None  # the k-d tree branch's, made at its first batch
         self._t0 = time.time()
         _write_json(self.dir / "scenario.json", scenario_to_dict(scenario))
         _write_json(self.dir / "metrics.json", {"complete": False, "mode": mode, "ticks": 0})
@@ -385,6 +384,12 @@ class RunWriter:
             self._obstacle_contacts, self._agent_contacts = out.last_obstacle, out.last_agent
             return out
         # many agents or obstacles: geometry.proximity's k-d trees, tick by tick
+        if self._obstacle_tree is None and len(self.form.obstacles):
+            # imported here, as geometry does: scipy is 0.4 s of the supervisor's start-up, which
+            # every run waits for, and a few agents among a few obstacles never need it
+            from scipy.spatial import cKDTree
+
+            self._obstacle_tree = cKDTree(self.form.obstacles)
         min_obs = min_agent = math.inf
         new: list[tuple[int, str, int, int, float]] = []
         for r in range(len(batch.tick)):

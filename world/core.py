@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from licm_swarm import geometry, wire
 from licm_swarm.config import Scenario
@@ -255,6 +254,10 @@ class WorldCore:
             close = geometry.within_range(self.q[live][:, None, :], sources[None, :, :], r)
             rows, cols = np.nonzero(close)
         else:
+            # imported here: scipy is a third of the role modules' import time, which every run's
+            # start-up waits for, and only fields this large need it
+            from scipy.spatial import cKDTree
+
             tree = cKDTree(sources)
             pairs = cKDTree(self.q[live]).sparse_distance_matrix(tree, r * (1 + 1e-9), output_type="ndarray")
             keep = geometry.within_range(self.q[live][pairs["i"]], sources[pairs["j"]], r)
