@@ -301,5 +301,36 @@ class Launcher:
         self._reader.join(1.0)
 
 
+_prestarted: Launcher | None = None
+
+
+def prestart() -> Launcher:
+    """Start the launcher now, for the run this command is about to make: its imports (the role
+    modules, 0.4 s and more of CPU) then run on the other core while the command does its own
+    (the CLI, the configuration, the supervisor: about as long).  :func:`take` hands it over."""
+    global _prestarted
+    if _prestarted is None:
+        _prestarted = Launcher()
+    return _prestarted
+
+
+def take() -> Launcher:
+    """The launcher :func:`prestart` started, or a new one."""
+    global _prestarted
+    launcher, _prestarted = _prestarted, None
+    return launcher if launcher is not None else Launcher()
+
+
+def discard_prestarted() -> None:
+    """A prestarted launcher nobody took (the command ended before its run: bad input, --help,
+    Ctrl-C): killed at once - it has forked nothing, and must not outlive the command."""
+    global _prestarted
+    launcher, _prestarted = _prestarted, None
+    if launcher is not None:
+        launcher.popen.kill()
+        launcher.popen.wait()
+        launcher._reader.join(1.0)
+
+
 if __name__ == "__main__":
     sys.exit(serve())

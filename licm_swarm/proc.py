@@ -18,6 +18,18 @@ ENV_SUPERVISED = "LICM_SUPERVISED_BY"  # the supervisor's pid, set in each child
 _PR_SET_PDEATHSIG = 1
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: its start time in ``/proc/self/stat``, in clock
+    ticks since boot, against the boot-time clock; 10 ms resolution); None elsewhere."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22 of stat(5); fields[0] is field 3
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - started
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 def become_supervised_child() -> None:
     """If started by a supervisor: ignore SIGINT and SIGHUP (the supervisor handles Ctrl-C and a
     closed terminal, and stops us in order) and ask the kernel to SIGTERM us if the supervisor

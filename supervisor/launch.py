@@ -26,14 +26,14 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import seal, secure, wire
+from licm_swarm import launcher, seal, secure, wire
 from licm_swarm.agent.node import asked_tuning
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
 from licm_swarm.launcher import Launcher, LauncherGone
 from licm_swarm.outcome import exit_code, summary_line
-from licm_swarm.proc import ChildProcess, settle_heap, stop_processes
+from licm_swarm.proc import ChildProcess, process_age_s, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
@@ -149,6 +149,7 @@ class Supervisor:
         self.intake = Intake(self.keys, self.form.n, scenario.stop.k_max, scenario.faults)  # checks and counts what comes in
         self.last_telemetry: Telemetry | None = None
         self.first_tick_s: float | None = None
+        self.command_first_tick_s: float | None = None  # the same, from the start of this process
         self.hub = ""
         self.child_args: list[str] = []
         self.writer: RunWriter | None = None
@@ -293,7 +294,7 @@ class Supervisor:
         t_up = time.monotonic()
         try:
             if writer is not None:
-                self.launcher = Launcher()  # its imports run while the network opens
+                self.launcher = launcher.take()  # prestarted by the command, or now: its imports run while the network opens
             try:
                 session, child_ep = self._open_network()
             except secure.SecureError as exc:  # up --secure: credentials that cannot be made or used here
@@ -392,6 +393,7 @@ class Supervisor:
                     ticks = self.intake.telemetry_message(payload)  # one or more ticks, in order
                     if ticks and self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
+                        self.command_first_tick_s = process_age_s()
                     for tel in ticks:
                         writer.record(tel.record)
                         links.add(tel)
@@ -485,7 +487,10 @@ class Supervisor:
             "world": {k: v for k, v in status.items()
                       if k in ("ticks_per_s", "real_time_factor", "overruns", "late_cmds", "wall_s", "late_answers", "phase_ms", "gc",
                                "clipped")},
+            # from the supervisor's start of the run's network (its own imports done) to the world's first tick ...
             "up_to_first_tick_s": round(self.first_tick_s, 4) if self.first_tick_s is not None else None,
+            # ... and from the start of the command's process (everything a user waits for; 10 ms resolution)
+            "command_to_first_tick_s": round(self.command_first_tick_s, 3) if self.command_first_tick_s is not None else None,
             "detections": self.detections,
             "detection_latency_ms_max": max(latencies) if latencies else None,
         }

@@ -11,7 +11,7 @@ from typing import Callable
 
 from licm_swarm.bench.procs import Group, group
 
-CLI = [sys.executable, "-m", "licm_swarm.cli"]
+CLI = [sys.executable, "-m", "licm_swarm"]  # the licm-swarm command itself (licm_swarm/entry.py)
 # the polygon arrives after a few hundred ticks; tolerances it does not reach before k_max (it
 # converges geometrically: about 1,200 ticks to 1e-12 at N = 6) run every run to k_max, so each
 # figure covers the same number of ticks
@@ -84,6 +84,7 @@ def figures(metrics: dict) -> dict:
         "overruns": world.get("overruns"),
         "wall_s": world.get("wall_s"),
         "up_to_first_tick_s": metrics.get("up_to_first_tick_s"),
+        "command_to_first_tick_s": metrics.get("command_to_first_tick_s"),
         "incidental_loss": metrics.get("incidental_loss"),
         "injected_loss": metrics.get("injected_loss"),
         "complete": metrics.get("complete"),

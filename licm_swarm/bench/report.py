@@ -39,13 +39,15 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
         ("bare (zenoh+numpy)", "bare_zenoh_numpy_vmhwm_mb", ".1f"), ("agent - bare", "agent_over_bare_mb", ".1f"),
         ("agent PSS", "agent_pss_mb_median", ".1f"), ("bare PSS", "bare_pss_mb", ".1f"),
     ]),
-    "startup": ("Startup: up -> first tick (s)", [
+    "startup": ("Startup: to the first tick (s), from the supervisor's start of the network / from the command's start", [
         ("N", "n", "d"), ("median", "up_to_first_tick_s_median", ".2f"), ("runs", "up_to_first_tick_s", "list"),
+        ("command median", "command_to_first_tick_s_median", ".2f"), ("command runs", "command_to_first_tick_s", "list"),
     ]),
     "scale": ("Scale: many agents, up -> first tick, tick rate, memory (PSS: shared pages counted once; MB)", [
         ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),
-        ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("incidental loss", "incidental_loss", "d"),
-        ("start->target", "start_distance", ".1f"), ("final->target", "final_target_distance", ".1f"),
+        ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("command->1st tick s", "command_to_first_tick_s", ".2f"),
+        ("incidental loss", "incidental_loss", "d"), ("start->target", "start_distance", ".1f"),
+        ("final->target", "final_target_distance", ".1f"),
         ("PSS sum", "pss_total_mb", ",.0f"), ("RSS sum", "rss_total_mb", ",.0f"), ("largest RSS", "largest_rss_mb", ".0f"),
         ("agent PSS", "agent_pss_mb_median", ".1f"), ("bare PSS", "bare_pss_mb", ".1f"), ("agent/bare", "agent_over_bare", ".2f"),
         ("complete", "complete", "s"),

@@ -234,14 +234,19 @@ class Runner:
         for n in p.startup_sizes:
 
             def one(n: int = n) -> dict:
-                values, pids = [], []
+                values, commands, pids = [], [], []
                 for i in range(p.startup_repeats):
                     m = emulator.up(n, self._run_dir(f"startup-{n}-{i}"), k_max=p.startup_k_max)
                     values.append(m.get("up_to_first_tick_s"))
+                    commands.append(m.get("command_to_first_tick_s"))
                     pids += m["_pids"]
-                ok = [v for v in values if v is not None]
-                return {"n": n, "runs": len(values), "up_to_first_tick_s_median": statistics.median(ok) if ok else None,
-                        "up_to_first_tick_s": values, "_pids": pids}
+
+                def median(xs: list) -> float | None:
+                    ok = [v for v in xs if v is not None]
+                    return statistics.median(ok) if ok else None
+
+                return {"n": n, "runs": len(values), "up_to_first_tick_s_median": median(values), "up_to_first_tick_s": values,
+                        "command_to_first_tick_s_median": median(commands), "command_to_first_tick_s": commands, "_pids": pids}
 
             rows.append(self._row(one, f"startup n={n} x{p.startup_repeats}", n=n))
         return rows

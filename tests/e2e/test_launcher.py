@@ -106,3 +106,69 @@ def test_the_launcher_refuses_to_fork_with_a_thread_running(tmp_path: Path) -> N
     finally:
         kill_process_group(p)
     assert not pid_alive(p.pid)
+
+
+def _group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_the_command_prestarts_the_launcher_for_up_and_takes_it_for_the_run(tmp_path: Path) -> None:
+    # the licm-swarm command (licm_swarm/entry.py) starts the launcher before its own imports; the run
+    # forks its roles through that very process (processes.json names it), and nothing is left after
+    out = tmp_path / "run"
+    script = tmp_path / "command.py"
+    script.write_text(
+        "import sys\n"
+        "from licm_swarm import entry, launcher\n"
+        "real = launcher.take\n"
+        "def take():\n"
+        "    la = real()\n"
+        "    print('taken', la.popen.pid, flush=True)\n"
+        "    return la\n"
+        "launcher.take = take\n"
+        "early = launcher.prestart\n"
+        "def prestart():\n"
+        "    la = early()\n"
+        "    print('prestarted', la.popen.pid, 'cli imported' if 'licm_swarm.cli' in sys.modules else 'before the cli', flush=True)\n"
+        "    return la\n"
+        "launcher.prestart = prestart\n"
+        f"sys.argv = ['licm-swarm', 'up', '--shape', 'triangle', '--set', 'stop.k_max=5', '--quiet', '--no-plots', '--out', {str(out)!r}]\n"
+        "entry.main()\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        kill_process_group(proc)
+    assert proc.returncode == 1, output  # k_max before arrival: completed, not arrived
+    taken = [int(line.split()[1]) for line in output.splitlines() if line.startswith("taken ")]
+    prestarted = [line.split(maxsplit=2)[1:] for line in output.splitlines() if line.startswith("prestarted ")]
+    processes = json.loads((out / "processes.json").read_text())
+    assert taken == [processes["launcher"]], output
+    assert prestarted == [[str(processes["launcher"]), "before the cli"]], output
+    assert wait_for(lambda: _group_gone(proc.pid), 10.0)
+
+
+@pytest.mark.parametrize("argv", [["up", "--shape", "nonexistent"], ["up", "--set", "stop.k_max=x"]])
+def test_a_prestarted_launcher_never_outlives_a_command_that_fails_before_its_run(argv: list[str], tmp_path: Path) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "licm_swarm", *argv, "--out", str(tmp_path / "run")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        # the launcher was started (the command began as a run) and is gone with the command, at once
+        assert _group_gone(proc.pid), "a process of the command's group is still running"
+    finally:
+        kill_process_group(proc)
+
+
+def test_only_up_prestarts() -> None:
+    from licm_swarm.entry import starts_a_run
+
+    assert starts_a_run(["up", "--shape", "triangle"]) and starts_a_run(["up"])
+    assert not starts_a_run(["up", "--help"]) and not starts_a_run(["up", "-h", "--shape", "x"])
+    assert not starts_a_run(["sim", "--shape", "triangle"]) and not starts_a_run([]) and not starts_a_run(["supervise"])
