@@ -278,8 +278,17 @@ def test_killed_agent_on_another_host_is_detected_and_the_rest_arrive(lan, tmp_p
     by = {e["by"] for e in downs}
     assert by and by <= {"world", "supervisor"} and "world" in by, downs
     noticed = min(e["tick"] for e in downs if e["by"] == "world")
-    print(f"multihost kill: killed after tick {facts['killed_at']}, world noticed at tick {noticed}, detected by {sorted(by)}")
-    assert facts["killed_at"] <= noticed <= facts["killed_at"] + 20
+    # the tick the kill landed in, as the world saw it: the first from which agent 2's commands (the
+    # receipts of its rx) confirm nothing its neighbours sent. The test's own view of the run, the
+    # trajectory file, lags the world by the telemetry's and the file's batches (tens of ticks)
+    with np.load(out / "links.npz") as links:
+        ticks, delivered, in_range = links["tick"], links["delivered"], links["in_range"]
+    silent = [int(t) for t, d, r in zip(ticks, delivered, in_range) if t >= facts["killed_at"] and r[:, 1].any() and not d[:, 1].any()]
+    assert silent, "agent 2 never stopped answering"
+    died = silent[0]
+    print(f"multihost kill: killed after tick {facts['killed_at']} (the trajectory file), its last command for tick {died - 1}, "
+          f"world noticed at tick {noticed}, detected by {sorted(by)}")
+    assert facts["killed_at"] <= died <= noticed <= died + 20
     # from the tick the world noticed, agent 2's body stays where it stopped
     q = trajectory(out)
     assert np.all(q[noticed:, 1] == q[noticed, 1])
