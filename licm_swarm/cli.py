@@ -7,13 +7,15 @@ Errors a user can cause (bad configuration, bad flags) print one line and exit w
 from __future__ import annotations
 
 import json
+import signal as _signal
 import sys
 from pathlib import Path
-from typing import Annotated, NoReturn, Optional
+from typing import Annotated, Any, NoReturn, Optional
 
 import typer
 
 from licm_swarm.config import ConfigError, Scenario, scenario_to_dict
+from licm_swarm.outcome import Interruption
 
 app = typer.Typer(
     add_completion=False,
@@ -844,8 +846,19 @@ def main() -> None:
     from typer.exceptions import TyperException
 
     sys.argv[1:] = _view_flag_default(sys.argv[1:])
+    interrupted = []
+
+    def on_sigint(signum: int, frame: Any) -> None:  # Python's own behaviour, remembered
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    if _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler:
+        _signal.signal(_signal.SIGINT, on_sigint)
     try:
         code = app(standalone_mode=False)
+        # typer turns a KeyboardInterrupt that no command caught into exit code 130, silently
+        if code == 130 and interrupted and not Interruption.said:
+            typer.echo("licm-swarm: interrupted", err=True)
     except TyperException as exc:  # usage errors: bad flag, bad value, missing argument
         if exc.format_message():  # empty when the help text was just printed
             typer.echo(f"licm-swarm: error: {exc.format_message()} (see --help)", err=True)

@@ -3,7 +3,8 @@
 The command's own imports (the CLI, the configuration models, the supervisor) take as long as the
 launcher's (the role modules); started before them, the launcher imports on the other core
 meanwhile, and the run's first fork does not wait for it.  Only the standard library and the
-launcher module are imported before the decision; everything else is the CLI's (``licm_swarm.cli``).
+launcher module are imported before the decision; everything else is the CLI's (``licm_swarm.cli``),
+whose imports a Ctrl-C may interrupt: that is one line and exit 130 too.
 """
 
 from __future__ import annotations
@@ -17,18 +18,19 @@ def starts_a_run(argv: list[str]) -> bool:
 
 
 def main() -> None:
-    prestarted = starts_a_run(sys.argv[1:])
-    if prestarted:
-        from licm_swarm import launcher
+    from licm_swarm import launcher
 
-        launcher.prestart()
     try:
+        if starts_a_run(sys.argv[1:]):
+            launcher.prestart()
         from licm_swarm.cli import main as cli_main
 
         cli_main()
+    except KeyboardInterrupt:  # Ctrl-C during the imports, before the CLI handles it: one line, as there
+        print("licm-swarm: interrupted", file=sys.stderr)
+        sys.exit(130)
     finally:
-        if prestarted:
-            launcher.discard_prestarted()  # not taken: the command ended before its run
+        launcher.discard_prestarted()  # one not taken: the command ended before its run
 
 
 if __name__ == "__main__":

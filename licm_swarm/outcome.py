@@ -12,6 +12,14 @@ SUMMARY_KEYS = ("arrived", "ticks", "final_target_distance", "formation_error_ma
                 "min_obstacle_clearance", "min_agent_separation", "collisions", "srm_triggers")
 
 
+class Interruption:
+    """Whether the command said it was interrupted: the CLI then does not say it again.  Commands
+    that catch Ctrl-C themselves (``sim``) set :attr:`said`; ``up``, ``supervise`` and ``sweep``
+    install their own signal handlers and say it there."""
+
+    said = False
+
+
 def exit_code(metrics: dict[str, Any]) -> int:
     """0: completed and arrived; 1: completed but did not arrive (k_max, leader lost, formation apart) or aborted;
     130: interrupted.  (2: bad input or refused and 3: cannot connect end before a run.)"""

@@ -8,7 +8,7 @@ from typing import Any
 
 from licm_swarm import engine
 from licm_swarm.config import Scenario
-from licm_swarm.outcome import exit_code, summary_line
+from licm_swarm.outcome import Interruption, exit_code, summary_line
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 
 
@@ -35,6 +35,7 @@ def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print
     except KeyboardInterrupt:
         metrics = writer.close(complete=False, reason="interrupted")
         echo(f"interrupted at tick {metrics['ticks']}; partial run in {run_dir}")
+        Interruption.said = True
         return 130
     metrics = writer.close(complete=True, reason=result.reason)
     if plots:

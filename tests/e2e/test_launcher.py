@@ -172,3 +172,28 @@ def test_only_up_prestarts() -> None:
     assert starts_a_run(["up", "--shape", "triangle"]) and starts_a_run(["up"])
     assert not starts_a_run(["up", "--help"]) and not starts_a_run(["up", "-h", "--shape", "x"])
     assert not starts_a_run(["sim", "--shape", "triangle"]) and not starts_a_run([]) and not starts_a_run(["supervise"])
+
+
+def test_ctrl_c_before_the_run_is_one_line_exit_130_and_leaves_nothing(tmp_path: Path) -> None:
+    # a Ctrl-C while `up` still reads its scenario (the launcher prestarted, no supervisor yet):
+    # typer makes such an interrupt exit 130 without a word; the CLI says it in one line
+    script = tmp_path / "command.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from licm_swarm import cli, entry\n"
+        "real = cli._scenario_with_faults\n"
+        "def interrupted(*args, **kwargs):\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return real(*args, **kwargs)\n"
+        "cli._scenario_with_faults = interrupted\n"
+        f"sys.argv = ['licm-swarm', 'up', '--shape', 'triangle', '--out', {str(tmp_path / 'run')!r}]\n"
+        "entry.main()\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 130, (out, err)
+        assert err.strip() == "licm-swarm: interrupted" and not out.strip(), (out, err)
+        assert _group_gone(proc.pid) and not (tmp_path / "run").exists()
+    finally:
+        kill_process_group(proc)
