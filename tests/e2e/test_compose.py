@@ -322,7 +322,9 @@ def test_dockerfile_install_steps_in_a_fresh_venv(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     t0 = time.monotonic()
-    res = subprocess.run([str(venv / "bin/pip"), "install", "--quiet", str(ctx)], capture_output=True, text=True,
+    # --no-compile: byte-compiling every dependency was half of this test's minute (the image compiles them;
+    # what is checked here is that the install resolves and the commands run)
+    res = subprocess.run([str(venv / "bin/pip"), "install", "--quiet", "--no-compile", str(ctx)], capture_output=True, text=True,
                          timeout=600, env=clean_env(PIP_DISABLE_PIP_VERSION_CHECK="1"), cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     install_s = time.monotonic() - t0
