@@ -231,12 +231,21 @@ class Launcher:
     forks the run's roles through it."""
 
     def __init__(self, env: dict[str, str] | None = None, start_new_session: bool = False) -> None:
-        # the children are forked into the launcher's process group (a test puts it in a group of its own)
-        self.popen = subprocess.Popen(
-            [sys.executable, "-m", "licm_swarm.launcher"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=None, env={**os.environ, **SINGLE_THREAD_ENV, **(env or {}), ENV_SUPERVISED: str(os.getpid())},
-            start_new_session=start_new_session,
-        )
+        # the children are forked into the launcher's process group (a test puts it in a group of its own).
+        # Ctrl-C reaches the whole foreground group, and the supervisor handles it: the launcher is
+        # started with SIGINT ignored (an ignored signal stays ignored across exec), so that not even
+        # its first imports, before it ignores SIGINT itself, can be interrupted with a traceback
+        in_main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
+        try:
+            self.popen = subprocess.Popen(
+                [sys.executable, "-m", "licm_swarm.launcher"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=None, env={**os.environ, **SINGLE_THREAD_ENV, **(env or {}), ENV_SUPERVISED: str(os.getpid())},
+                start_new_session=start_new_session,
+            )
+        finally:
+            if in_main_thread:
+                signal.signal(signal.SIGINT, previous)
         self.cond = threading.Condition()
         self.codes: dict[int, int] = {}
         self.answers: dict[str, dict[str, Any]] = {}

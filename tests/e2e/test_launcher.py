@@ -197,3 +197,20 @@ def test_ctrl_c_before_the_run_is_one_line_exit_130_and_leaves_nothing(tmp_path:
         assert _group_gone(proc.pid) and not (tmp_path / "run").exists()
     finally:
         kill_process_group(proc)
+
+
+def test_the_launcher_ignores_ctrl_c_from_its_first_instruction() -> None:
+    # Ctrl-C goes to the whole foreground group; the launcher is started with SIGINT ignored, so it is
+    # ignored before any of its own code runs (read right after the start, before its imports are done)
+    import signal as signals
+
+    before = signals.getsignal(signals.SIGINT)
+    la = Launcher(start_new_session=True)
+    try:
+        with open(f"/proc/{la.popen.pid}/status") as f:
+            ignored = int(next(line for line in f if line.startswith("SigIgn:")).split()[1], 16)
+        assert ignored & (1 << (signals.SIGINT - 1)), f"SigIgn {ignored:x}"
+        assert signals.getsignal(signals.SIGINT) is before  # the caller's own handler is back
+    finally:
+        la.close()
+        kill_process_group(la.popen)
