@@ -2,4 +2,5 @@
 
 from licm_swarm.entry import main
 
-main()
+if __name__ == "__main__":
+    main()
