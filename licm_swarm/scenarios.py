@@ -49,7 +49,7 @@ def _polygon(n: int, spacing: float) -> tuple[np.ndarray, list[tuple[int, int]]]
     # agent n-1 -> vertex 0 at angle 0 (front); the C library's cos and sin (numpy's depend on the
     # CPU: the same scenario must make the same offsets on every machine)
     angles = [2.0 * math.pi * ((i + 1) % n) / n for i in range(n)]
-    pts = radius * np.array([[math.cos(a), math.sin(a)] for a in angles]).reshape(n, 2)
+    pts = radius * np.array([[math.cos(a), math.sin(a)] for a in angles])
     edges = [(i, (i + 1) % n) for i in range(n)] if n > 2 else [(0, 1)]
     return pts, edges
 

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -116,14 +117,20 @@ def _group_gone(pgid: int) -> bool:
     return False
 
 
+def _command(tmp_path: Path, prelude: str, argv: list[str], **popen: Any) -> subprocess.Popen:
+    """``licm-swarm ARGV`` through its entry point (``licm_swarm/entry.py``) in a process group of its
+    own, after ``prelude``: Python that wraps what the test watches."""
+    script = tmp_path / "command.py"
+    script.write_text(f"import sys\nfrom licm_swarm import entry\n{prelude}sys.argv = {['licm-swarm', *argv]!r}\nentry.main()\n")
+    return subprocess.Popen([sys.executable, str(script)], text=True, start_new_session=True, **popen)
+
+
 def test_the_command_prestarts_the_launcher_for_up_and_takes_it_for_the_run(tmp_path: Path) -> None:
     # the licm-swarm command (licm_swarm/entry.py) starts the launcher before its own imports; the run
     # forks its roles through that very process (processes.json names it), and nothing is left after
     out = tmp_path / "run"
-    script = tmp_path / "command.py"
-    script.write_text(
-        "import sys\n"
-        "from licm_swarm import entry, launcher\n"
+    prelude = (
+        "from licm_swarm import launcher\n"
         "real = launcher.take\n"
         "def take():\n"
         "    la = real()\n"
@@ -135,11 +142,9 @@ def test_the_command_prestarts_the_launcher_for_up_and_takes_it_for_the_run(tmp_
         "    la = early()\n"
         "    print('prestarted', la.popen.pid, 'cli imported' if 'licm_swarm.cli' in sys.modules else 'before the cli', flush=True)\n"
         "    return la\n"
-        "launcher.prestart = prestart\n"
-        f"sys.argv = ['licm-swarm', 'up', '--shape', 'triangle', '--set', 'stop.k_max=5', '--quiet', '--no-plots', '--out', {str(out)!r}]\n"
-        "entry.main()\n")
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+        "launcher.prestart = prestart\n")
+    proc = _command(tmp_path, prelude, ["up", "--shape", "triangle", "--set", "stop.k_max=5", "--quiet", "--no-plots", "--out", str(out)],
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         output, _ = proc.communicate(timeout=120)
     finally:
@@ -177,19 +182,16 @@ def test_only_up_prestarts() -> None:
 def test_ctrl_c_before_the_run_is_one_line_exit_130_and_leaves_nothing(tmp_path: Path) -> None:
     # a Ctrl-C while `up` still reads its scenario (the launcher prestarted, no supervisor yet):
     # typer makes such an interrupt exit 130 without a word; the CLI says it in one line
-    script = tmp_path / "command.py"
-    script.write_text(
-        "import os, signal, sys\n"
-        "from licm_swarm import cli, entry\n"
+    prelude = (
+        "import os, signal\n"
+        "from licm_swarm import cli\n"
         "real = cli._scenario_with_faults\n"
         "def interrupted(*args, **kwargs):\n"
         "    os.kill(os.getpid(), signal.SIGINT)\n"
         "    return real(*args, **kwargs)\n"
-        "cli._scenario_with_faults = interrupted\n"
-        f"sys.argv = ['licm-swarm', 'up', '--shape', 'triangle', '--out', {str(tmp_path / 'run')!r}]\n"
-        "entry.main()\n")
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+        "cli._scenario_with_faults = interrupted\n")
+    proc = _command(tmp_path, prelude, ["up", "--shape", "triangle", "--out", str(tmp_path / "run")],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 130, (out, err)
@@ -202,15 +204,13 @@ def test_ctrl_c_before_the_run_is_one_line_exit_130_and_leaves_nothing(tmp_path:
 def test_the_launcher_ignores_ctrl_c_from_its_first_instruction() -> None:
     # Ctrl-C goes to the whole foreground group; the launcher is started with SIGINT ignored, so it is
     # ignored before any of its own code runs (read right after the start, before its imports are done)
-    import signal as signals
-
-    before = signals.getsignal(signals.SIGINT)
+    before = signal.getsignal(signal.SIGINT)
     la = Launcher(start_new_session=True)
     try:
         with open(f"/proc/{la.popen.pid}/status") as f:
             ignored = int(next(line for line in f if line.startswith("SigIgn:")).split()[1], 16)
-        assert ignored & (1 << (signals.SIGINT - 1)), f"SigIgn {ignored:x}"
-        assert signals.getsignal(signals.SIGINT) is before  # the caller's own handler is back
+        assert ignored & (1 << (signal.SIGINT - 1)), f"SigIgn {ignored:x}"
+        assert signal.getsignal(signal.SIGINT) is before  # the caller's own handler is back
     finally:
         la.close()
         kill_process_group(la.popen)
