@@ -25,6 +25,7 @@ would end the run, as the supervisor's own does.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import threading
@@ -133,50 +134,88 @@ class Shot:
     touched: frozenset[str]  # fields the mutation changed
 
 
+BOOLEANS, ONE_IN_5, SHORT_TEXT = st.booleans(), st.integers(0, 4), st.text(max_size=3)
+
+
+@functools.cache
+def field_names(names: tuple[str, ...]) -> st.SearchStrategy:
+    """One to three of a message's fields."""
+    return st.lists(st.sampled_from(names), min_size=1, max_size=3, unique=True)
+
+
 @st.composite
 def mutated(draw, data: dict) -> tuple[dict, frozenset[str]]:
     """A near-valid variant: up to three fields replaced by an odd value or dropped, maybe one added."""
     data = dict(data)
-    names = draw(st.lists(st.sampled_from(sorted(data)), min_size=1, max_size=3, unique=True))
+    names = draw(field_names(tuple(sorted(data))))
     for name in names:
-        if draw(st.booleans()):
+        if draw(BOOLEANS):
             data.pop(name)
         else:
             data[name] = draw(ODD)
-    if draw(st.integers(0, 4)) == 0:
-        extra = draw(st.text(max_size=3))
+    if draw(ONE_IN_5) == 0:
+        extra = draw(SHORT_TEXT)
         data[extra] = draw(ODD_SCALARS)
         names.append(extra)
     return data, frozenset(names)
 
 
+# built once: a strategy made inside a draw is validated again at every draw (a third of the
+# corpus's generation time)
+ROUTES = st.sampled_from(["up"] * 5 + ["down"] * 4 + ["ctl", "telemetry", "status", "up_badkey", "down_badkey", "nobody"])
+TICK_CATS = st.sampled_from(["far_future", "far_future", "far_past", "recent_past", "zero"])
+AGENT_IDS = st.integers(1, N)
+UP_KINDS = st.sampled_from(["cmd", "cmd", "cmd", "pose"])
+ODD_CHUNK = st.sampled_from(ODD_CHUNKS)
+ODD_UP_KINDS = st.sampled_from(["state", "rx", "Cmd", "cmd2", "x"])
+DOWN_AGENTS = st.sampled_from([2, 3, 4])
+DOWN_KINDS = st.sampled_from(["rx", "rx", "state"])
+ODD_DOWN_KINDS = st.sampled_from(ODD_CHUNKS + ["pose", "cmd"])
+NOBODY_KEYS = st.sampled_from(["OTHER/agent/3/cmd", "OTHER/world/rx/3", "OTHER/ctl", "OTHER/telemetry", "world/rx/1",
+                               "world/rx/5", "world/state/0", "agent/3/cmd/x", "foo", "alive/agent/3", "world"])
+ONE_IN_10, ONE_IN_100, ONE_IN_300 = st.integers(0, 9), st.integers(0, 99), st.integers(0, 299)
+VARIANTS = st.sampled_from(["valid"] * 10 + ["near"] * 7 + ["mismatch", "garbage", "other_kind"])
+GARBAGE = st.one_of(st.binary(max_size=40), st.builds(lambda v: msgpack.packb(v), ODD))
+MESSAGE_KINDS = st.sampled_from(["cmd", "pose", "rx", "state"])
+TICK_OFFSETS = st.integers(0, 1 << 20)
+MODELS = {"cmd": cmd_models, "pose": pose_models, "rx": rx_models, "state": state_models}
+
+
+@functools.cache
+def model_strategy(kind: str, agent: int) -> st.SearchStrategy:
+    return MODELS[kind](agent)
+
+
+@functools.cache
+def other_ids(agent: int) -> st.SearchStrategy:
+    """Ids a message of ``agent`` can be mislabelled with: another agent, one past the run, the largest."""
+    return st.sampled_from([a for a in range(1, N + 1) if a != agent] + [N + 1, wire.MAX_AGENTS])
+
+
 @st.composite
 def shots(draw, clock: str) -> Shot:
-    route = draw(st.sampled_from(["up"] * 5 + ["down"] * 4 + ["ctl", "telemetry", "status", "up_badkey", "down_badkey", "nobody"]))
-    tick_cat = draw(st.sampled_from(["far_future", "far_future", "far_past", "recent_past", "zero"]))
+    route = draw(ROUTES)
+    tick_cat = draw(TICK_CATS)
     agent, kind, tail = None, route, route
     if route in ("up", "up_badkey"):
-        agent = draw(st.integers(1, N))
-        kind = draw(st.sampled_from(["cmd", "cmd", "cmd", "pose"]))
+        agent = draw(AGENT_IDS)
+        kind = draw(UP_KINDS)
         tail = f"agent/{agent}/{kind}"
         if route == "up_badkey":
-            tail = draw(st.sampled_from([f"agent/{draw(st.sampled_from(ODD_CHUNKS))}/{kind}",
-                                         f"agent/{agent}/{draw(st.sampled_from(['state', 'rx', 'Cmd', 'cmd2', 'x']))}"]))
+            tail = draw(st.sampled_from([f"agent/{draw(ODD_CHUNK)}/{kind}", f"agent/{agent}/{draw(ODD_UP_KINDS)}"]))
     elif route in ("down", "down_badkey"):
-        agent = draw(st.sampled_from([2, 3, 4]))
-        kind = draw(st.sampled_from(["rx", "rx", "state"]))
-        tail = f"world/{kind}/{agent}" if route == "down" else f"world/{draw(st.sampled_from(ODD_CHUNKS + ['pose', 'cmd']))}/{agent}"
+        agent = draw(DOWN_AGENTS)
+        kind = draw(DOWN_KINDS)
+        tail = f"world/{kind}/{agent}" if route == "down" else f"world/{draw(ODD_DOWN_KINDS)}/{agent}"
     elif route == "nobody":  # another run, a dead agent's downlink, ids of no agent, keys nobody listens to
-        tail = draw(st.sampled_from(["OTHER/agent/3/cmd", "OTHER/world/rx/3", "OTHER/ctl", "OTHER/telemetry", "world/rx/1",
-                                     "world/rx/5", "world/state/0", "agent/3/cmd/x", "foo", "alive/agent/3", "world"]))
+        tail = draw(NOBODY_KEYS)
         kind = "cmd"
-    if route == "up" and agent == TARGETED and draw(st.integers(0, 9)) == 0:
+    if route == "up" and agent == TARGETED and draw(ONE_IN_10) == 0:
         tick_cat = "now"  # a plausible forgery: its fate is the race with the real message
-    if route == "down" and agent == TARGETED and draw(st.integers(0, 99)) == 0:
+    if route == "down" and agent == TARGETED and draw(ONE_IN_100) == 0:
         # a plausible rx one or two ticks ahead: the agent answers it and takes the real ones up to
         # it as old - under lockstep each costs the world a deadline (clock.deadline_ms)
         tick_cat = "next"
-    model = {"cmd": cmd_models, "pose": pose_models, "rx": rx_models, "state": state_models}.get(kind)
     if route == "ctl":
         data = as_dict(draw(ctl_models))
     elif route == "telemetry":
@@ -186,26 +225,25 @@ def shots(draw, clock: str) -> Shot:
         data = as_dict(data) if not isinstance(data, dict) else data
         kind = data["kind"]
     else:
-        data = as_dict(draw(model(agent if agent else 1)))
+        data = as_dict(draw(model_strategy(kind, agent if agent else 1)))
     touched: frozenset[str] = frozenset()
     raw = None
     # (hypothesis favours the ends of a range: the oversized one is a value in the middle of it)
-    kinds = ["valid"] * 10 + ["near"] * 7 + ["mismatch", "garbage", "other_kind"]
-    variant = "oversized" if draw(st.integers(0, 299)) == 137 else draw(st.sampled_from(kinds))
+    variant = "oversized" if draw(ONE_IN_300) == 137 else draw(VARIANTS)
     if variant == "near":
         data, touched = draw(mutated(data))
     elif variant == "mismatch" and "id" in data:
-        data["id"] = draw(st.sampled_from([a for a in range(1, N + 1) if a != data["id"]] + [N + 1, wire.MAX_AGENTS]))
+        data["id"] = draw(other_ids(data["id"]))
         touched = frozenset({"id"})
     elif variant == "garbage":
-        raw = draw(st.one_of(st.binary(max_size=40), st.builds(lambda v: msgpack.packb(v), ODD)))
+        raw = draw(GARBAGE)
     elif variant == "other_kind":
-        other = draw(st.sampled_from(["cmd", "pose", "rx", "state"]))
-        data = as_dict(draw({"cmd": cmd_models, "pose": pose_models, "rx": rx_models, "state": state_models}[other](agent or 1)))
+        other = draw(MESSAGE_KINDS)
+        data = as_dict(draw(model_strategy(other, agent or 1)))
         touched = frozenset({"kind"})
     elif variant == "oversized":
         raw = b"\x00" * (wire.MAX_PAYLOAD + 1)
-    return Shot(route, tail, agent, kind, data, raw, tick_cat, draw(st.integers(0, 1 << 20)), touched)
+    return Shot(route, tail, agent, kind, data, raw, tick_cat, draw(TICK_OFFSETS), touched)
 
 
 def generate(clock: str, count: int) -> list[Shot]:
