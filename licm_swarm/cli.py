@@ -59,12 +59,19 @@ def load_scenario(shape: str | None, config: Path | None, agents: int | None, ov
 
 
 def _blame_override(message: str, overrides: list[str]) -> str:
-    """``--shape triangle: clock.rate_hz: ...`` names the flag instead when a ``--set`` put that value there."""
+    """``--shape triangle: clock.rate_hz: ...`` names the flag instead when a ``--set`` put that
+    value there; a problem with a section the ``--set`` made (``foo: unknown key`` for
+    ``--set foo.bar=1``) names the flag and the section."""
+    if message.startswith("--set"):
+        return message
     for text in reversed(overrides):
-        key = text.partition("=")[0].strip()
-        marker = f": {key}: "
-        if key and marker in message and not message.startswith("--set"):
-            return f"--set {text}: {message.split(marker, 1)[1]}"
+        parts = text.partition("=")[0].strip().split(".")
+        for depth in range(len(parts), 0, -1):
+            key = ".".join(parts[:depth])
+            marker = f": {key}: "
+            if key and marker in message:
+                rest = message.split(marker, 1)[1]
+                return f"--set {text}: {rest}" if depth == len(parts) else f"--set {text}: {key}: {rest}"
     return message
 
 

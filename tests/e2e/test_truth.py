@@ -74,6 +74,8 @@ def bad_inputs(tmp_path: Path, old_run: Path) -> list[tuple[list[str], list[str]
         (["up", "--loss", "-0.1"], ["--loss '-0.1'", ">= 0"]),
         (["up", "--clock", "sometimes"], ["--clock sometimes", "lockstep or realtime"]),
         (["up", "--set", "clock.rate_hz=0"], ["--set clock.rate_hz=0"]),
+        (["up", "--set", "colour.hue=1"], ["--set colour.hue=1", "colour: unknown key"]),
+        (["sim", "--set", "gains.hue=1"], ["--set gains.hue=1", "unknown key"]),
         (["up", "--restart-after", "0", "--kill", "2@5"], ["--restart-after 0", ">= 1"]),
         (["up", "--restart-after", "5"], ["--restart-after 5", "no --kill"]),
         (["sweep", "--parallel", "-2"], ["--parallel -2"]),
