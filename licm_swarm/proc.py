@@ -39,13 +39,19 @@ def become_supervised_child() -> None:
         return
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the world's liveliness watch still stops agents
-        pass
+    die_with_parent(signal.SIGTERM)  # not Linux: the world's liveliness watch still stops agents
     if str(os.getppid()) != parent:  # the supervisor died before prctl took effect
         os._exit(143)
+
+
+def die_with_parent(sig: int = signal.SIGKILL) -> bool:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux's
+    ``PR_SET_PDEATHSIG``); False where that is not available."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def settle_heap() -> None:

@@ -23,12 +23,15 @@ indices are 0-based, labels are the paper's (``Leader``, followers ``R1``, ``R2`
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import json
+import os
+import signal
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Callable, cast
 
 import matplotlib
 
@@ -42,11 +45,12 @@ from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
-from scipy.spatial import cKDTree
 
+from licm_swarm import geometry
 from licm_swarm.config import Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors_batch
+from licm_swarm.proc import die_with_parent
 from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
 
 DPI = 130
@@ -80,8 +84,33 @@ def obstacle_distances(q: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
     if len(obstacles) == 0:
         return np.full(q.shape[:2], np.inf)
-    dist, _ = cKDTree(obstacles).query(q.reshape(-1, 2))
-    return np.asarray(dist, dtype=float).reshape(q.shape[:2])
+    dist, _ = nearest_obstacle(q.reshape(-1, 2), obstacles)
+    return dist.reshape(q.shape[:2])
+
+
+BRUTE_FORCE_PAIRS = 4_000_000  # point-obstacle pairs up to which plain numpy does the nearest-obstacle query
+_CHUNK_PAIRS = 250_000  # pairs per numpy pass (a (points, obstacles, 2) difference array of 4 MB)
+
+
+def nearest_obstacle(points: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each point (P, 2): the distance to the nearest of the obstacles (M, 2), M >= 1, and its
+    index.  Plain numpy while P x M is small - the paper's fields have a handful of obstacles, and
+    scipy's import costs a small run's figures 0.4 s - a k-d tree beyond."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if len(points) * len(obstacles) > BRUTE_FORCE_PAIRS:
+        from scipy.spatial import cKDTree
+
+        dist, index = cKDTree(obstacles).query(points)
+        return np.asarray(dist, dtype=float), np.asarray(index, dtype=np.intp)
+    dist = np.empty(len(points))
+    index = np.empty(len(points), dtype=np.intp)
+    step = max(1, _CHUNK_PAIRS // len(obstacles))
+    for start in range(0, len(points), step):
+        d = geometry.norm2(points[start:start + step, None, :] - obstacles[None, :, :])
+        j = d.argmin(axis=1)
+        index[start:start + step] = j
+        dist[start:start + step] = d[np.arange(len(j)), j]
+    return dist, index
 
 
 def leader_positions(q: np.ndarray, leader: np.ndarray) -> np.ndarray:
@@ -294,9 +323,6 @@ class _Run:
     def rho_m(self) -> float:
         return float(self.scenario.gains.rho_m)
 
-    @functools.cached_property
-    def obstacle_tree(self) -> cKDTree:
-        return cKDTree(self.form.obstacles)
 
     @property
     def start_leader(self) -> int:
@@ -371,7 +397,7 @@ def _draw_ranges(ax: Axes, run: _Run, resolution: int = 300) -> None:
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     xs, ys = np.linspace(x0, x1, resolution), np.linspace(y0, y1, resolution)
     gx, gy = np.meshgrid(xs, ys)
-    dist, _ = run.obstacle_tree.query(np.column_stack([gx.ravel(), gy.ravel()]))
+    dist, _ = nearest_obstacle(np.column_stack([gx.ravel(), gy.ravel()]), run.form.obstacles)
     dist = dist.reshape(gx.shape)
     if dist.min() > run.rho_m:
         return
@@ -474,8 +500,8 @@ def _zoom_region(run: _Run) -> tuple[int, np.ndarray] | None:
     if row is None:
         return None
     agent = int(np.argmin(dist[row]))
-    _, j = run.obstacle_tree.query(run.traj.q[row, agent])
-    return row, obs[int(j)]
+    _, j = nearest_obstacle(run.traj.q[row, agent], obs)
+    return row, obs[int(j[0])]
 
 
 def _obstacle_handles(run: _Run) -> list[Line2D]:
@@ -729,14 +755,79 @@ def _event_marks(ax1: Axes, ax2: Axes, ax3: Axes, run: _Run) -> None:
             ax.axvline(t[row], color=LEADER_COLOR, lw=1.0, ls="-.", label="leader handover" if ax is ax2 and m == 0 else None)
 
 
-def write_all(run_dir: Path) -> list[Path]:
-    """Draw the figures of a run directory into it; returns the paths of the PNGs written."""
+def write_all(run_dir: Path, parallel: bool = True) -> list[Path]:
+    """Draw the figures of a run directory into it; returns the paths of the PNGs written.
+
+    With ``parallel`` the scenes (the slowest figure) are drawn in a forked child while this
+    process draws the other two, so on two cores the three take about the time of two: the
+    triangle's figures 2.9 -> 1.6 s here, most of what ``up --shape triangle`` waits for after its
+    last tick.  Where that child cannot be forked, fails or takes too long, this process draws the
+    scenes itself (so a drawing error is raised here, as without it)."""
     run = _load(Path(run_dir))
-    return [
-        plot_paths(run, run.dir / "paths.png"),
-        plot_scenes(run, run.dir / "scenes.png"),
-        plot_errors(run, run.dir / "errors.png"),
-    ]
+    scenes = run.dir / "scenes.png"
+    aside = scenes.with_name(f".scenes-{os.getpid()}.png")  # the child's, renamed when complete
+    child = _draw_in_child(lambda: plot_scenes(run, aside)) if parallel else None
+    exit_code: int | None = None  # the child's, once reaped
+    try:
+        paths = plot_paths(run, run.dir / "paths.png")
+        errors = plot_errors(run, run.dir / "errors.png")
+        if child is not None:
+            exit_code = _wait_child(child)
+    finally:
+        if child is not None and exit_code is None:  # an error here, Ctrl-C, or a child still drawing: it goes now
+            _stop_child(child)
+        if exit_code != 0:
+            aside.unlink(missing_ok=True)
+    if exit_code == 0:
+        os.replace(aside, scenes)
+    else:
+        plot_scenes(run, scenes)
+    return [paths, scenes, errors]
+
+
+CHILD_TIMEOUT_S = 120.0  # a child drawing longer than this is taken for stuck: the figure is drawn here
+
+
+def _draw_in_child(draw: Callable[[], object]) -> int | None:
+    """Fork a child that runs ``draw`` and exits 0 (1 on any error, silently: the parent draws it
+    again and raises); None where there is no fork.  The child ignores Ctrl-C (the parent stops it)
+    and dies with the parent (``PR_SET_PDEATHSIG``): no orphan either way."""
+    if not hasattr(os, "fork"):
+        return None
+    try:
+        pid = os.fork()
+    except OSError:
+        return None
+    if pid:
+        return pid
+    code = 1
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        die_with_parent()
+        draw()
+        code = 0
+    except BaseException:  # any error: the parent draws it again and reports it
+        pass
+    finally:
+        os._exit(code)
+
+
+def _wait_child(pid: int) -> int | None:
+    """The child's exit code, or None if it is still running after :data:`CHILD_TIMEOUT_S`."""
+    deadline = time.monotonic() + CHILD_TIMEOUT_S
+    while time.monotonic() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        time.sleep(0.01)
+    return None
+
+
+def _stop_child(pid: int) -> None:
+    """Kill and reap a child not reaped yet (its pid cannot have been reused)."""
+    with contextlib.suppress(ProcessLookupError, ChildProcessError):
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
 
 
 __all__ = [
@@ -749,6 +840,7 @@ __all__ = [
     "event_rows",
     "formation_error_series",
     "leader_positions",
+    "nearest_obstacle",
     "obstacle_distances",
     "outline_indices",
     "plot_errors",

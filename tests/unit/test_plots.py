@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import struct
+import time
 from pathlib import Path
 
 import numpy as np
@@ -218,6 +220,72 @@ def test_sim_writes_three_pngs(triangle_run):
     for name in FIGURES:
         (triangle_run / name).unlink()
     assert_figures(triangle_run, plots.write_all(triangle_run))
+
+
+def test_scenes_drawn_in_a_child_are_the_same_bytes_and_leave_nothing(triangle_run, tmp_path):
+    """write_all draws the scenes in a forked child: the same PNGs as drawn one after the other,
+    no child left, no file but the three."""
+    run_dir = tmp_path / "parallel"
+    shutil.copytree(triangle_run, run_dir)
+    plots.write_all(run_dir, parallel=False)
+    serial = {name: (run_dir / name).read_bytes() for name in FIGURES}
+    before = set(run_dir.iterdir())
+    children: list[int] = []
+    fork = plots._draw_in_child
+
+    def counted(draw):
+        pid = fork(draw)
+        children.append(pid)
+        return pid
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plots, "_draw_in_child", counted)
+        assert_figures(run_dir, plots.write_all(run_dir))
+    assert len(children) == 1 and children[0] is not None
+    with pytest.raises(ChildProcessError):  # reaped: not a zombie, not running
+        os.waitpid(children[0], os.WNOHANG)
+    assert {name: (run_dir / name).read_bytes() for name in FIGURES} == serial
+    assert set(run_dir.iterdir()) == before
+
+
+def test_a_failed_child_is_drawn_again_here_and_an_error_here_stops_the_child(triangle_run, tmp_path):
+    run_dir = tmp_path / "fallback"
+    shutil.copytree(triangle_run, run_dir)
+    (run_dir / "scenes.png").unlink()
+
+    def failing_child(draw):
+        pid = os.fork()
+        if pid == 0:
+            os._exit(1)  # a child that drew nothing
+        return pid
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plots, "_draw_in_child", failing_child)
+        assert_figures(run_dir, plots.write_all(run_dir))  # the scenes too, drawn by this process
+    # an error in this process while the child draws: the error is raised, the child is stopped
+    children: list[int] = []
+
+    def slow_child(draw):
+        pid = os.fork()
+        if pid == 0:
+            time.sleep(60)
+            os._exit(0)
+        children.append(pid)
+        return pid
+
+    def broken(run, path):
+        raise RuntimeError("drawing failed")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plots, "_draw_in_child", slow_child)
+        mp.setattr(plots, "plot_errors", broken)
+        t0 = time.monotonic()
+        with pytest.raises(RuntimeError, match="drawing failed"):
+            plots.write_all(run_dir)
+    assert time.monotonic() - t0 < 30
+    with pytest.raises(ChildProcessError):
+        os.waitpid(children[0], os.WNOHANG)
+    assert not [p for p in run_dir.iterdir() if p.name.startswith(".scenes-")]
 
 
 @pytest.mark.filterwarnings("ignore:Some errors were detected")  # genfromtxt on the torn last row
