@@ -323,7 +323,6 @@ class _Run:
     def rho_m(self) -> float:
         return float(self.scenario.gains.rho_m)
 
-
     @property
     def start_leader(self) -> int:
         return int(self.traj.leader[0])
@@ -760,9 +759,10 @@ def write_all(run_dir: Path, parallel: bool = True) -> list[Path]:
 
     With ``parallel`` the scenes (the slowest figure) are drawn in a forked child while this
     process draws the other two, so on two cores the three take about the time of two: the
-    triangle's figures 2.9 -> 1.6 s here, most of what ``up --shape triangle`` waits for after its
-    last tick.  Where that child cannot be forked, fails or takes too long, this process draws the
-    scenes itself (so a drawing error is raised here, as without it)."""
+    triangle's figures 2.2-3.2 -> 1.3-1.8 s here (alternating, warm), most of what
+    ``up --shape triangle`` waited for after its last tick.  Where that child cannot be forked,
+    fails or takes too long, this process draws the scenes itself (so a drawing error is raised
+    here, as without it)."""
     run = _load(Path(run_dir))
     scenes = run.dir / "scenes.png"
     aside = scenes.with_name(f".scenes-{os.getpid()}.png")  # the child's, renamed when complete
