@@ -790,9 +790,10 @@ CHILD_TIMEOUT_S = 120.0  # a child drawing longer than this is taken for stuck: 
 
 def _draw_in_child(draw: Callable[[], object]) -> int | None:
     """Fork a child that runs ``draw`` and exits 0 (1 on any error, silently: the parent draws it
-    again and raises); None where there is no fork.  The child ignores Ctrl-C (the parent stops it)
-    and dies with the parent (``PR_SET_PDEATHSIG``): no orphan either way."""
-    if not hasattr(os, "fork"):
+    again and raises); None where there is no fork (or no ``/proc/self/fd``, see
+    :func:`reopen_font_files`).  The child ignores Ctrl-C (the parent stops it) and dies with the
+    parent (``PR_SET_PDEATHSIG``): no orphan either way."""
+    if not hasattr(os, "fork") or not os.path.isdir(FD_DIR):
         return None
     try:
         pid = os.fork()
@@ -804,12 +805,46 @@ def _draw_in_child(draw: Callable[[], object]) -> int | None:
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         die_with_parent()
+        reopen_font_files()
         draw()
         code = 0
     except BaseException:  # any error: the parent draws it again and reports it
         pass
     finally:
         os._exit(code)
+
+
+FD_DIR = "/proc/self/fd"
+FONT_SUFFIXES = (".ttf", ".otf", ".ttc", ".afm", ".pfa", ".pfb")
+
+
+def reopen_font_files() -> int:
+    """In a forked child: give every font file it inherited open a file description of its own,
+    on the same descriptor number; returns how many.
+
+    A forked child shares its parent's open file descriptions, and with them their offsets.
+    FreeType reads a font by seeking and reading, and matplotlib keeps the fonts it used open (in
+    font objects a child can still reach, e.g. through the mathtext cache): two processes drawing
+    text from the same font then move each other's offset between a seek and its read, and one of
+    them reads another glyph's bytes (``FT_Load_Glyph ... invalid outline``)."""
+    count = 0
+    for name in os.listdir(FD_DIR):
+        try:
+            fd = int(name)
+            path = os.readlink(f"{FD_DIR}/{name}")
+        except (ValueError, OSError):  # the listing's own descriptor, closed since
+            continue
+        if not path.lower().endswith(FONT_SUFFIXES):
+            continue
+        offset = os.lseek(fd, 0, os.SEEK_CUR)
+        fresh = os.open(path, os.O_RDONLY)
+        try:
+            os.dup2(fresh, fd, inheritable=os.get_inheritable(fd))
+        finally:
+            os.close(fresh)
+        os.lseek(fd, offset, os.SEEK_SET)
+        count += 1
+    return count
 
 
 def _wait_child(pid: int) -> int | None:

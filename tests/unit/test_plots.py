@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib import font_manager, ft2font
 
 from licm_swarm.scenarios import resolve
 from licm_swarm.supervisor import plots
@@ -246,6 +248,36 @@ def test_scenes_drawn_in_a_child_are_the_same_bytes_and_leave_nothing(triangle_r
         os.waitpid(children[0], os.WNOHANG)
     assert {name: (run_dir / name).read_bytes() for name in FIGURES} == serial
     assert set(run_dir.iterdir()) == before
+
+
+def test_a_drawing_child_reads_its_fonts_through_file_offsets_of_its_own(triangle_run, tmp_path):
+    """A forked child shares its parent's file offsets: the child that draws the scenes reopens the
+    font files it inherited, so its reads cannot move this process's (two processes reading one
+    font raced: 'FT_Load_Glyph ... invalid outline')."""
+    run_dir = tmp_path / "fonts"
+    shutil.copytree(triangle_run, run_dir)
+    plots.write_all(run_dir, parallel=False)  # fonts opened here, and kept open by matplotlib
+    # and one held here, as a cache would hold it (matplotlib's own font cache is emptied in a child)
+    held = ft2font.FT2Font(font_manager.findfont("DejaVu Sans"))
+    held.set_text("held", 0.0)
+    fonts = []
+    for name in os.listdir("/proc/self/fd"):
+        with contextlib.suppress(OSError):
+            if os.readlink(f"/proc/self/fd/{name}").lower().endswith(plots.FONT_SUFFIXES):
+                fonts.append(int(name))
+    assert fonts
+    before = {fd: os.lseek(fd, 0, os.SEEK_CUR) for fd in fonts}
+
+    def move_every_font_offset() -> None:  # what a child reading its fonts does to the offsets
+        for fd in fonts:
+            with contextlib.suppress(OSError):  # a font object the child dropped: closed there
+                os.lseek(fd, before[fd] + 7919, os.SEEK_SET)
+
+    pid = plots._draw_in_child(move_every_font_offset)
+    assert pid is not None
+    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
+    assert {fd: os.lseek(fd, 0, os.SEEK_CUR) for fd in fonts} == before
+    assert held.get_width_height()[0] > 0
 
 
 def test_a_failed_child_is_drawn_again_here_and_an_error_here_stops_the_child(triangle_run, tmp_path):
