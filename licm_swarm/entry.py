@@ -9,6 +9,7 @@ whose imports a Ctrl-C may interrupt: that is one line and exit 130 too.
 
 from __future__ import annotations
 
+import gc
 import sys
 
 
@@ -31,6 +32,10 @@ def main() -> None:
         sys.exit(130)
     finally:
         launcher.discard_prestarted()  # one not taken: the command ended before its run
+        # the interpreter's exit collects every object still alive (matplotlib's, numpy's, the
+        # run's): 0.25-0.4 s after a run that drew its figures. Frozen, they are not scanned; files
+        # are closed by then, and the standard streams and atexit handlers are flushed and run as usual
+        gc.freeze()
 
 
 if __name__ == "__main__":
