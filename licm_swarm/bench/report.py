@@ -43,6 +43,12 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
         ("N", "n", "d"), ("median", "up_to_first_tick_s_median", ".2f"), ("runs", "up_to_first_tick_s", "list"),
         ("command median", "command_to_first_tick_s_median", ".2f"), ("command runs", "command_to_first_tick_s", "list"),
     ]),
+    "command": ("The quick start's command, licm-swarm up --shape triangle, end to end (s, medians), and its figures alone", [
+        ("runs", "runs", "len"), ("wall", "wall_s_median", ".2f"), ("command->1st tick", "command_to_first_tick_s_median", ".2f"),
+        ("ticks", "ticks_wall_s_median", ".2f"), ("figures after metrics", "figures_after_metrics_s_median", ".2f"),
+        ("last line->exit", "last_line_to_exit_s_median", ".3f"), ("figures one by one", "figures_serial_s_median", ".2f"),
+        ("figures, scenes in a child", "figures_parallel_s_median", ".2f"),
+    ]),
     "scale": ("Scale: many agents, up -> first tick, tick rate, memory (PSS: shared pages counted once; MB)", [
         ("N", "n", "d"), ("topology", "topology", "s"), ("ticks", "ticks", "d"), ("ticks/s", "ticks_per_s", ",.1f"),
         ("up->1st tick s", "up_to_first_tick_s", ".2f"), ("command->1st tick s", "command_to_first_tick_s", ".2f"),
@@ -62,6 +68,8 @@ COLUMNS: dict[str, tuple[str, list[tuple[str, str, str]]]] = {
 def _fmt(value: Any, spec: str) -> str:
     if value is None:
         return "-"
+    if spec == "len":
+        return str(len(value))
     if spec == "list":
         return ", ".join("-" if v is None else f"{v:.2f}" for v in value)
     if spec == "s" or isinstance(value, bool):

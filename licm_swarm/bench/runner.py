@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-SECTIONS = ("floor", "lockstep", "realtime", "engine", "memory", "startup", "liveness", "scale")
+SECTIONS = ("floor", "lockstep", "realtime", "engine", "memory", "startup", "command", "liveness", "scale")
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,7 @@ class Plan:
     startup_sizes: tuple[int, ...] = (6, 24, 100)  # with the default topology (auto: the router from 48)
     startup_repeats: int = 3
     startup_k_max: int = 20
+    command_repeats: int = 3  # licm-swarm up --shape triangle, as a user runs it
     liveness_kills: int = 20
     lockstep_floor_seconds: float = 3.0  # the floor measured again right before each lockstep run (back to back)
     scale_sizes: tuple[int, ...] = (100, 250)
@@ -53,8 +54,8 @@ FULL = Plan()
 QUICK = Plan(
     floor_sizes=(3, 6), floor_seconds=0.5, floor_direct_topologies=(), lockstep_sizes=(3, 6), lockstep_k_max={3: 100, 6: 100},
     realtime_sizes=(6,), realtime_rates=(50.0,), realtime_seconds=1.0, realtime_floor=False, engine_steps={6: 200, 100: 100, 1000: 30},
-    memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, liveness_kills=5, lockstep_floor_seconds=0.5,
-    scale_sizes=(48,), scale_k_max={48: 100},
+    memory_k_max=100, startup_sizes=(6,), startup_repeats=1, startup_k_max=5, command_repeats=1, liveness_kills=5,
+    lockstep_floor_seconds=0.5, scale_sizes=(48,), scale_k_max={48: 100},
 )
 
 
@@ -250,6 +251,13 @@ class Runner:
 
             rows.append(self._row(one, f"startup n={n} x{p.startup_repeats}", n=n))
         return rows
+
+    def command(self) -> list[dict]:
+        from licm_swarm.bench import command
+
+        p = self.plan
+        return [self._row(lambda: command.measure(self._run_dir("command"), p.command_repeats),
+                          f"command: licm-swarm up --shape triangle x{p.command_repeats}, then its figures alone")]
 
     def scale(self) -> list[dict]:
         from licm_swarm.bench import scale

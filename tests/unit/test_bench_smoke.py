@@ -64,3 +64,19 @@ def test_runner_writes_json_and_table(tmp_path: Path) -> None:
     assert json.loads(out.read_text())["sections"]["engine"][0]["n"] == 6
     for name, rows in results["sections"].items():
         assert report.table(name, rows).row_count == len(rows)
+
+
+def test_command_section_times_the_quick_start_and_leaves_nothing(tmp_path: Path) -> None:
+    r = runner.Runner(runner.Plan(command_repeats=1), ("command",), workdir=tmp_path / "work", echo=lambda s: None, keep=True)
+    results = r.run()
+    (row,) = results["sections"]["command"]
+    assert "error" not in row, row.get("error")
+    assert results["leftover_processes"] == [] and results["processes_started"] >= 5  # the command, world, 3 agents
+    (run,) = row["runs"]
+    assert run["ticks"] == 472  # the paper's triangle, arrived
+    for key in ("wall_s", "command_to_first_tick_s", "ticks_wall_s", "figures_after_metrics_s", "last_line_to_exit_s"):
+        assert positive_finite(run[key]), key
+    assert run["wall_s"] > run["command_to_first_tick_s"] + run["ticks_wall_s"]
+    assert len(row["figures_serial_s"]) == len(row["figures_parallel_s"]) == 1
+    assert all(positive_finite(x) for x in row["figures_serial_s"] + row["figures_parallel_s"])
+    assert report.table("command", [row]).row_count == 1
