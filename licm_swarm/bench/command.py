@@ -59,7 +59,8 @@ def figures_alone(run_dir: Path, pairs: int) -> tuple[list[float], list[float]]:
     from licm_swarm.supervisor import plots
 
     plots.write_all(run_dir, parallel=False)
-    serial, parallel = [], []
+    serial: list[float] = []
+    parallel: list[float] = []
     for _ in range(pairs):
         for mode, times in ((False, serial), (True, parallel)):
             t0 = time.perf_counter()
