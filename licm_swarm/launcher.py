@@ -305,8 +305,15 @@ class Launcher:
         try:
             self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
+            pass
+        self.kill()
+
+    def kill(self) -> None:
+        """End the launcher at once if it still runs (SIGKILL: for one that has forked nothing, or
+        that did not end when asked) and reap it."""
+        if self.popen.poll() is None:
             self.popen.kill()
-            self.popen.wait()
+        self.popen.wait()
         self._reader.join(1.0)
 
 
@@ -336,9 +343,7 @@ def discard_prestarted() -> None:
     global _prestarted
     launcher, _prestarted = _prestarted, None
     if launcher is not None:
-        launcher.popen.kill()
-        launcher.popen.wait()
-        launcher._reader.join(1.0)
+        launcher.kill()
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from licm_swarm.bench.emulator import CLI, RunFailed, read_json
+from licm_swarm.bench.emulator import CLI, RunFailed, read_json, run_pids
 from licm_swarm.bench.procs import group
 
 FIGURES = ("paths.png", "scenes.png", "errors.png")
@@ -37,8 +37,7 @@ def one_command(out: Path, timeout: float = 120.0) -> dict:
             lines.append(line.rstrip())
         proc.wait(timeout=timeout)
         end = time.monotonic()
-        processes = read_json(out / "processes.json") or {}  # the run's world, agents and launcher: checked gone after
-        g.adopt([p for p in (processes.get("world"), *(processes.get("agents") or {}).values(), processes.get("launcher")) if p])
+        g.adopt(run_pids(read_json(out / "processes.json") or {}))
         pids = list(g.pids)
     metrics = read_json(out / "metrics.json") or {}
     if proc.returncode != 0 or not metrics.get("arrived") or not all((out / f).is_file() for f in FIGURES):

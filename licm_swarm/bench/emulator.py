@@ -22,6 +22,12 @@ class RunFailed(RuntimeError):
     pass
 
 
+def run_pids(processes: dict) -> list[int]:
+    """The pids a run's ``processes.json`` names besides the supervisor: the world, the agents and
+    the launcher (checked gone after each measurement)."""
+    return [int(p) for p in (processes.get("world"), *(processes.get("agents") or {}).values(), processes.get("launcher")) if p]
+
+
 def read_json(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text())
@@ -57,7 +63,7 @@ def up(n: int, out: Path, *, k_max: int, clock: str = "lockstep", rate: float | 
             if processes is None:
                 time.sleep(0.02)
         if processes is not None:
-            g.adopt([processes["world"], *processes["agents"].values(), *([processes["launcher"]] if processes.get("launcher") else [])])
+            g.adopt(run_pids(processes))
             if watch is not None:
                 watch(g, processes)
         try:
