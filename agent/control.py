@@ -78,6 +78,8 @@ class LawParams:
     leader_speed: float = 0.06
     velocity_window: int = 2
     feedforward_gain: float = 0.95
+    step_bound: float = 0.0
+    dt: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("epsilon", "gamma", "rho_m", "rho_a", "v_max"):
@@ -94,6 +96,8 @@ class LawParams:
             raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
         if self.law not in LAWS:
             raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
+        if not 0 <= self.step_bound < 2 or not self.dt > 0:
+            raise ValueError(f"step_bound must be in [0, 2) and dt > 0, got {self.step_bound}, {self.dt}")
         if not self.leader_speed > 0 or self.velocity_window < 0 or not 0 <= self.feedforward_gain <= 1:
             raise ValueError("leader_speed must be > 0, velocity_window >= 0 and feedforward_gain in [0, 1]")
 
@@ -127,7 +131,18 @@ class LawParams:
             leader_speed=c.leader_speed,
             velocity_window=c.velocity_window,
             feedforward_gain=c.feedforward_gain,
+            step_bound=g.step_bound,
+            dt=scenario.limits.dt,
         )
+
+    def consensus_gain(self, leader: bool, degree: int) -> float:
+        """The consensus gain of an agent with ``degree`` formation neighbours: ``kappa`` (leader) or
+        ``epsilon``, capped at ``step_bound / (degree dt)`` when a bound is set, so that every row of
+        the consensus step ``x+ = (I - dt K L) x`` has ``dt k_i d_i <= step_bound < 2`` (docs/law.md)."""
+        gain = self.kappa if leader else self.epsilon
+        if self.step_bound > 0 and degree > 0:
+            return min(gain, self.step_bound / (degree * self.dt))
+        return gain
 
 
 def scatter_sum(n: int, owner: np.ndarray, rows: FloatArray) -> FloatArray:
@@ -323,6 +338,8 @@ class ControlInputs:
     obs_owner, obs_q : (M,), (M, 2) sensed obstacles (and bodies of dead agents).
     vel_owner, vel : (V,), (V, 2) velocity estimates of consensus neighbours (the ``licm`` law's
         feed-forward), rows ordered by (owner, id); neighbours without an estimate have no row.
+    degree : (B,) number of formation neighbours of each agent (heard or not): the consensus
+        gains' degree bound (:meth:`LawParams.consensus_gain`); None: no agent's gain is capped.
     """
 
     q: FloatArray
@@ -337,6 +354,17 @@ class ControlInputs:
     obs_q: FloatArray
     vel_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     vel: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    degree: np.ndarray | None = None
+
+
+def consensus_gains(inputs: ControlInputs, params: LawParams) -> tuple[np.ndarray, np.ndarray]:
+    """(B,) follower and leader consensus gains of each agent of the batch (:meth:`LawParams.consensus_gain`)."""
+    n = len(inputs.q)
+    if inputs.degree is None or params.step_bound <= 0:
+        return np.full(n, params.epsilon), np.full(n, params.kappa)
+    degree = inputs.degree.tolist()
+    return (np.array([params.consensus_gain(False, d) for d in degree], dtype=float),
+            np.array([params.consensus_gain(True, d) for d in degree], dtype=float))
 
 
 @dataclass(frozen=True)
@@ -378,8 +406,9 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
     )
     leader = inputs.is_leader[:, None]
     tx, ty = (float(v) for v in inputs.target)
+    epsilon, kappa = (g[:, None] for g in consensus_gains(inputs, params))
     if params.law == "paper":
-        goal = np.where(leader, attraction(q, inputs.target, params.gamma) + params.kappa * c, params.epsilon * c)
+        goal = np.where(leader, attraction(q, inputs.target, params.gamma) + kappa * c, epsilon * c)
     else:
         lead = np.flatnonzero(inputs.is_leader)
         if len(lead):
@@ -387,10 +416,14 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
         pull = saturate(attraction(q, np.array([tx, ty]), params.gamma), params.leader_speed)
         count = np.bincount(inputs.vel_owner, minlength=n).astype(float)
         mean_v = (scatter_sum(n, inputs.vel_owner, inputs.vel) / np.where(count > 0, count, 1.0)[:, None]) * params.feedforward_gain
-        goal = np.where(leader, pull + params.kappa * c, params.epsilon * c + mean_v)
+        goal = np.where(leader, pull + kappa * c, epsilon * c + mean_v)
     repulsive = params.mu * f
     gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
-    u = saturate(goal + repulsive + gamma, params.v_max)
+    if params.law == "paper":
+        u = saturate(goal + repulsive + gamma, params.v_max)
+    else:  # licm: the leader's Gamma joins its bounded goal term, so that its detour does not outrun the formation
+        lead_u = saturate(pull + gamma, params.leader_speed) + kappa * c + repulsive
+        u = saturate(np.where(leader, lead_u, goal + repulsive + gamma), params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive, (tx, ty))
 
 
@@ -466,12 +499,14 @@ def one_agent_command(
     state: SrmOne,
     p: LawParams,
     velocities: list | None = None,
+    degree: int = 0,
 ) -> OneCommand:
     """:func:`licm_commands` for one agent, in plain floats: what an agent process computes.
 
     ``nbr`` holds ``(x_j, y_j, dx_j - dx_i, dy_j - dy_i)`` per consensus neighbour, ``obstacles``
     and ``agents`` hold ``(x, y)`` rows, ``velocities`` the ``(vx, vy)`` estimates of the
-    neighbours that have one (``licm`` law), each in the batch path's row order.  At one agent numpy's
+    neighbours that have one (``licm`` law), each in the batch path's row order, ``degree`` the
+    agent's number of formation neighbours (its gain's bound; 0: none).  At one agent numpy's
     per-call overhead is ten times the arithmetic.  Every operation below is the batch path's, in
     the same order, on IEEE doubles (+, -, *, / and sqrt are correctly rounded in both), so the
     results are bit-identical to the batch path's row - a unit test checks this on random inputs.
@@ -487,15 +522,16 @@ def one_agent_command(
     fax, fay = _repulsion_one(qx, qy, agents, p.rho_a, p.k_r)
     fx, fy = fox + fax, foy + fay
     tx, ty = target
+    k = p.consensus_gain(is_leader, degree)
     if p.law == "paper":
         if is_leader:
-            gx, gy = p.gamma * (tx - qx) + p.kappa * cx, p.gamma * (ty - qy) + p.kappa * cy
+            gx, gy = p.gamma * (tx - qx) + k * cx, p.gamma * (ty - qy) + k * cy
         else:
-            gx, gy = p.epsilon * cx, p.epsilon * cy
+            gx, gy = k * cx, k * cy
     elif is_leader:
         tx, ty = clear_goal((tx, ty), obstacles, p.rho_m)
         px, py = saturate_one(p.gamma * (tx - qx), p.gamma * (ty - qy), p.leader_speed)
-        gx, gy = px + p.kappa * cx, py + p.kappa * cy
+        gx, gy = px + k * cx, py + k * cy
     else:
         vxs, vys = [], []
         for vx, vy in velocities or []:
@@ -503,7 +539,7 @@ def one_agent_command(
             vys.append(vy)
         mvx, mvy = _row_sums(vxs, vys)
         count = float(len(vxs)) if vxs else 1.0
-        gx, gy = p.epsilon * cx + (mvx / count) * p.feedforward_gain, p.epsilon * cy + (mvy / count) * p.feedforward_gain
+        gx, gy = k * cx + (mvx / count) * p.feedforward_gain, k * cy + (mvy / count) * p.feedforward_gain
     rx, ry = p.mu * fx, p.mu * fy
     # stress response, eq. (9)
     triggered = False
@@ -532,7 +568,11 @@ def one_agent_command(
         state = SrmOne(stuck, hold, (dirx, diry), (anx, any_), age, repelled)
     else:
         gamx = gamy = 0.0
-    u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
+    if is_leader and p.law != "paper":  # the batch path's order: (sat(pull + Gamma) + k c) + repulsion
+        bx, by = saturate_one(px + gamx, py + gamy, p.leader_speed)
+        u = saturate_one((bx + k * cx) + rx, (by + k * cy) + ry, p.v_max)
+    else:
+        u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
     return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry), (tx, ty))
 
 
@@ -542,7 +582,7 @@ def _one_agent_commands(inputs: ControlInputs, state: SrmState, p: LawParams) ->
     tx, ty = inputs.target.tolist()
     q = inputs.q[0].tolist()
     one = one_agent_command((q[0], q[1]), bool(inputs.is_leader[0]), (tx, ty), nbr, inputs.obs_q.tolist(), inputs.agent_q.tolist(),
-                            SrmOne.of(state), p, inputs.vel.tolist())
+                            SrmOne.of(state), p, inputs.vel.tolist(), 0 if inputs.degree is None else int(inputs.degree[0]))
     new_state = one.srm.batch() if p.srm_enabled else state
     return ControlOutputs(np.array([one.u]), new_state, np.array([one.triggered]), np.array([one.srm_active]),
                           np.array([one.goal]), np.array([one.repulsive]), one.target)

@@ -143,7 +143,7 @@ class AgentBrain:
             if j in remember:
                 self._remember(j, k, x, y)
         inputs = self.inputs()
-        out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities)
+        out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities, len(self.neighbours))
         self.srm = out.srm
         ux, uy = out.u
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)

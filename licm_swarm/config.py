@@ -119,6 +119,11 @@ class EnvironmentConfig(_Section):
 # Gains the paper leaves open, per law: what each law was tuned with (README, "The control law").
 # A scenario that does not set them gets its law's values (see Scenario._law_defaults).
 LAW_GAINS: dict[str, dict[str, float]] = {"licm": {"epsilon": 0.4, "kappa": 0.4}, "paper": {"epsilon": 0.2, "kappa": 0.05}}
+# The bound on gain x degree x dt that keeps each law's consensus step inside the unit circle on any
+# graph (docs/law.md, "Gains and the graph"); 0 leaves the gains as they are.  It applies to the
+# gains a law picks for itself: a scenario that sets epsilon or kappa gets exactly those gains
+# (and a warning when they leave the unit circle), unless it sets step_bound too.
+LAW_STEP_BOUND: dict[str, float] = {"licm": 0.8, "paper": 0.0}
 
 
 class ControlConfig(_Section):
@@ -155,6 +160,12 @@ class GainsConfig(_Section):
         description="Leader coupling to its neighbours (eq. 13); default 0.4 (licm: added after the goal term is "
         "bounded, so the leader waits), 0.05 (paper: below epsilon, so that a member that cannot reach its slot "
         "slows the leader without holding it off the target).",
+    )
+    step_bound: float = Field(
+        0.8, ge=0, lt=2,
+        description="Each agent's consensus gain is min(gain, step_bound / (degree x dt)), its degree the number of its "
+        "formation neighbours: the discrete consensus step stays inside the unit circle on any graph. Default 0.8 "
+        "(licm; the paper's rings keep their gains), 0 (paper law, or gains.epsilon/kappa set: the gains as given).",
     )
     mu: float = Field(0.02, ge=0, le=10, description="Weight of the repulsive force (eq. 15, 16).")
     k_r: float = Field(1.0, ge=0, le=100, description="Repulsion gain (eq. 7).")
@@ -317,7 +328,10 @@ class Scenario(_Section):
         law = control.get("law", "licm") if isinstance(control, dict) else "licm"
         gains = data.get("gains", {})
         if law in LAW_GAINS and isinstance(gains, dict):
-            data = {**data, "gains": {**LAW_GAINS[law], **gains}}
+            # gains the scenario sets are taken as given: the law's degree bound is for its own picks
+            chosen = "epsilon" in gains or "kappa" in gains
+            bound = {"step_bound": 0.0 if chosen else LAW_STEP_BOUND[law]}
+            data = {**data, "gains": {**LAW_GAINS[law], **bound, **gains}}
         return data
 
     @model_validator(mode="after")

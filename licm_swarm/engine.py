@@ -129,6 +129,7 @@ def ideal_inputs(
         obs_q=form.obstacles[oj],
         vel_owner=vel_owner,
         vel=vel,
+        degree=form.degree,
     )
 
 

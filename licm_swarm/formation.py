@@ -49,3 +49,8 @@ class Formation:
             initial=np.array([p[:2] for p in a.initial], dtype=float),
             initial_heading=np.array([p[2] for p in a.initial], dtype=float),
         )
+
+    @property
+    def degree(self) -> np.ndarray:
+        """(N,) number of formation neighbours of each agent."""
+        return np.array([len(nb) for nb in self.neighbours], dtype=np.int64)

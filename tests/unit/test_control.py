@@ -7,6 +7,8 @@ equations are cited by number (5 attraction, 7/14 repulsion, 9 SRM, 12 consensus
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -736,6 +738,7 @@ def _single(inp: ControlInputs, b: int) -> ControlInputs:
         obs_q=inp.obs_q[o_].copy(),
         vel_owner=np.zeros(len(v_), dtype=I64),
         vel=inp.vel[v_].copy(),
+        degree=None if inp.degree is None else inp.degree[b : b + 1].copy(),
     )
 
 
@@ -744,9 +747,10 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
+@pytest.mark.parametrize("step_bound", [0.0, 0.5])
 @pytest.mark.parametrize("law", ["paper", "licm"])
 @pytest.mark.parametrize("seed", range(6))
-def test_batch_equals_single_agent_bit_for_bit(seed, law):
+def test_batch_equals_single_agent_bit_for_bit(seed, law, step_bound):
     rng = np.random.default_rng(seed)
     b = int(rng.integers(2, 9))
     # even seeds: the stall detector does the triggering (any motion is "no progress", force
@@ -757,8 +761,9 @@ def test_batch_equals_single_agent_bit_for_bit(seed, law):
         epsilon=0.3, gamma=0.07, kappa=0.13, mu=0.11, k_r=1.3, rho_m=1.1, rho_a=0.7, v_max=0.37,
         srm_force_ratio=0.01 if stall_seed else 0.95, srm_window=1 + (seed // 2) % 2, srm_hold=3, srm_magnitude=0.4,
         srm_stall_window=2 + seed % 3, srm_stall_distance=10.0 if stall_seed else 0.05, srm_stall_goal_force=0.05,
-        law=law, leader_speed=0.05 + 0.01 * seed,
+        law=law, leader_speed=0.05 + 0.01 * seed, step_bound=step_bound,
     )
+    degree = rng.integers(0, 7, size=b).astype(I64)  # formation degrees: the gains' bound, when set, caps some
     batch_state = SrmState(
         rng.integers(0, 3, size=b).astype(I64),
         rng.integers(0, 3, size=b).astype(I64),
@@ -770,7 +775,7 @@ def test_batch_equals_single_agent_bit_for_bit(seed, law):
     single_states = [batch_state.take(np.array([i])) for i in range(b)]
     triggers = active = stall_triggers = 0
     for _tick in range(40):
-        inp = _random_tick(rng, b)
+        inp = dataclasses.replace(_random_tick(rng, b), degree=degree)
         out = licm_commands(inp, batch_state, p)
         for i in range(b):
             one = licm_commands(_single(inp, i), single_states[i], p)
