@@ -422,7 +422,9 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
     if params.law == "paper":
         u = saturate(goal + repulsive + gamma, params.v_max)
     else:  # licm: the leader's Gamma joins its bounded goal term, so that its detour does not outrun the formation
-        lead_u = saturate(pull + gamma, params.leader_speed) + kappa * c + repulsive
+        # (a second saturation of an already bounded pull could move its last bit: only with Gamma on)
+        detour = np.where((srm.hold > 0)[:, None], saturate(pull + gamma, params.leader_speed), pull)
+        lead_u = detour + kappa * c + repulsive
         u = saturate(np.where(leader, lead_u, goal + repulsive + gamma), params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive, (tx, ty))
 
@@ -569,7 +571,7 @@ def one_agent_command(
     else:
         gamx = gamy = 0.0
     if is_leader and p.law != "paper":  # the batch path's order: (sat(pull + Gamma) + k c) + repulsion
-        bx, by = saturate_one(px + gamx, py + gamy, p.leader_speed)
+        bx, by = saturate_one(px + gamx, py + gamy, p.leader_speed) if state.hold > 0 else (px, py)
         u = saturate_one((bx + k * cx) + rx, (by + k * cy) + ry, p.v_max)
     else:
         u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)

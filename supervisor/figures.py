@@ -132,3 +132,64 @@ def transit(scenario: Scenario, ticks: np.ndarray, figures: TickFigures) -> dict
         "transit_formation_error_max": float(np.nanmax(err)) if np.isfinite(err).any() else None,
         "transit_formation_error_rms": float(np.sqrt(figures.error_sq_sum[inside].sum() / count)) if count else None,
     }
+
+
+# --- oscillation -----------------------------------------------------------------------------
+# A step "reverses" when it turns by more than 120 degrees from the agent's step before it while
+# both are longer than half of v_max dt: the signature of a discrete-time loop overshooting back
+# and forth (a period-2 cycle), not of a turn, of a stop or of an obstacle's slow push.
+REVERSAL_SPEED = 0.5  # share of v_max
+REVERSAL_COS = -0.5  # cos 120 degrees
+# the run's verdict: an agent whose steps reverse in this share of the last OSCILLATION_WINDOW ticks is oscillating
+OSCILLATION_WINDOW = 50
+OSCILLATION_SHARE = 0.25
+
+
+def step_reversals(q: np.ndarray, alive: np.ndarray, step_limit: float) -> np.ndarray:
+    """(B - 2, N) bool: row r says whether the steps q[r] -> q[r+1] -> q[r+2] reverse (see above),
+    seen at tick r + 2; ``q`` (B, N, 2) consecutive poses, ``alive`` (B, N), ``step_limit`` v_max dt."""
+    if len(q) < 3:
+        return np.zeros((0, q.shape[1]), dtype=bool)
+    s = np.diff(q, axis=0)
+    a, b = s[:-1], s[1:]
+    la, lb = geometry.norm2(a), geometry.norm2(b)
+    fast = (la >= REVERSAL_SPEED * step_limit) & (lb >= REVERSAL_SPEED * step_limit)
+    turned = (a * b).sum(axis=-1) < REVERSAL_COS * la * lb
+    return fast & turned & alive[:-2] & alive[1:-1] & alive[2:]
+
+
+def oscillation(q: np.ndarray, alive: np.ndarray, v_max: float, dt: float) -> dict[str, object]:
+    """The oscillation figures of a whole run: per agent the share of its ticks whose step reversed
+    (``chatter``) and its control effort sum |u| dt (the distance its commands asked for; the world
+    applies them saturated, so it is the path length unless a command was clipped), and the agents
+    oscillating over the last ``OSCILLATION_WINDOW`` ticks (the verdict's ``oscillating``)."""
+    n = q.shape[1]
+    rev = step_reversals(q, alive, v_max * dt)
+    live = alive[:-2] & alive[1:-1] & alive[2:] if len(q) >= 3 else np.zeros((0, n), dtype=bool)
+    count = live.sum(axis=0)
+    share = np.where(count > 0, rev.sum(axis=0) / np.maximum(count, 1), 0.0)
+    tail, tail_live = rev[-OSCILLATION_WINDOW:], live[-OSCILLATION_WINDOW:]
+    tail_share = np.where(tail_live.sum(axis=0) > 0, tail.sum(axis=0) / np.maximum(tail_live.sum(axis=0), 1), 0.0)
+    full = len(tail) >= OSCILLATION_WINDOW
+    oscillating = [i + 1 for i in np.flatnonzero(full & (tail_share >= OSCILLATION_SHARE) & alive[-1]).tolist()]
+    effort = geometry.norm2(np.diff(q, axis=0)).sum(axis=0) if len(q) > 1 else np.zeros(n)
+    return {
+        "chatter": {str(i + 1): round(float(v), 6) for i, v in enumerate(share)},
+        "chatter_max": round(float(share.max()), 6) if n else 0.0,
+        "control_effort": {str(i + 1): float(v) for i, v in enumerate(effort)},
+        "oscillating": oscillating,
+        "oscillating_share": {str(i): round(float(tail_share[i - 1]), 6) for i in oscillating},
+    }
+
+
+def verdict(metrics: dict[str, object]) -> str:
+    """Why a run that ended did not arrive, in a line: its reason, and an oscillation when there was one."""
+    reason = str(metrics.get("reason"))
+    oscillating = metrics.get("oscillating") or []
+    if not oscillating or not isinstance(oscillating, list):
+        return reason
+    shares = metrics.get("oscillating_share") or {}
+    worst = max(float(v) for v in shares.values()) if isinstance(shares, dict) and shares else 0.0
+    who = ", ".join(str(i) for i in oscillating[:8]) + (" ..." if len(oscillating) > 8 else "")
+    return (f"oscillating ({reason}): agent{'s' if len(oscillating) > 1 else ''} {who} reversed their step in up to "
+            f"{worst:.0%} of the last {OSCILLATION_WINDOW} ticks")

@@ -35,6 +35,7 @@ from licm_swarm.launcher import Launcher, LauncherGone
 from licm_swarm.outcome import exit_code, summary_line
 from licm_swarm.proc import ChildProcess, process_age_s, settle_heap, stop_processes
 from licm_swarm.supervisor.faults import ProcessFaults
+from licm_swarm.supervisor.figures import verdict
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 from licm_swarm.zsession import AccessRefused, Endpoints, free_port, open_session
@@ -503,7 +504,7 @@ class Supervisor:
             plots.write_all(self.run_dir)
         self.echo(summary_line(metrics) + f"  injected_loss={metrics['injected_loss']}  incidental_loss={metrics['incidental_loss']}")
         if not metrics["arrived"]:
-            self.echo(f"not arrived: {reason}")
+            self.echo(f"not arrived: {verdict(metrics)}")
         self.echo(f"run directory: {self.run_dir}")
         return exit_code(metrics)
 

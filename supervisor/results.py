@@ -36,7 +36,7 @@ from licm_swarm import geometry, wire
 from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import BatchContacts, batch_contacts
-from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
+from licm_swarm.supervisor.figures import TickFigures, oscillation, tick_figures, transit
 from licm_swarm.supervisor.spill import Spill
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
@@ -462,6 +462,7 @@ class RunWriter:
             arrived = bool(fig.leader_distance[-1] <= stop.arrival_tolerance
                            and (not len(live_err) or float(np.max(live_err)) <= stop.formation_tolerance))
             ticks = t.tick
+            final.update(oscillation(t.q, t.alive, lim.v_max, lim.dt))
         else:
             final = {"ticks": 0, "final_target_distance": None, "formation_error_max": None, "formation_error_rms": None, "path_length": {}}
             arrived, ticks = False, np.zeros(0, dtype=np.int64)

@@ -9,6 +9,7 @@ from typing import Any
 from licm_swarm import engine
 from licm_swarm.config import Scenario
 from licm_swarm.outcome import Interruption, exit_code, summary_line
+from licm_swarm.supervisor.figures import verdict
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
 
 
@@ -44,6 +45,6 @@ def run_sim(scenario: Scenario, out: Path | None, plots: bool = True, echo=print
         plotting.write_all(run_dir)
     echo(summary_line(metrics))
     if not metrics["arrived"]:
-        echo(f"not arrived: {result.reason}")
+        echo(f"not arrived: {verdict(metrics)}")
     echo(f"run directory: {run_dir}")
     return exit_code(metrics)
