@@ -52,6 +52,7 @@ from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors_batch
 from licm_swarm.proc import die_with_parent
 from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
+from licm_swarm.supervisor.figures import OSCILLATION_SHARE, OSCILLATION_WINDOW, step_reversals
 
 DPI = 130
 LEADER_COLOR = "#d62728"
@@ -352,7 +353,8 @@ class _Run:
             return f"partial run, {len(self.traj.tick) - 1} ticks"
         if m.get("arrived"):
             return f"arrived at k={m.get('arrival_tick')}"
-        return f"not arrived ({m.get('reason', 'ended')}, k={m.get('ticks')})"
+        why = "oscillating" if m.get("oscillating") else m.get("reason", "ended")
+        return f"not arrived ({why}, k={m.get('ticks')})"
 
 
 def _load(run_dir: Path) -> _Run:
@@ -690,8 +692,8 @@ def plot_errors(run: _Run, path: Path) -> Path:
     tol = float(run.scenario.stop.arrival_tolerance)
     lim = run.scenario.limits
 
-    fig = Figure(figsize=(9.0, 8.6), layout="constrained")
-    ax1, ax2, ax3 = fig.subplots(3, 1, sharex=True)
+    fig = Figure(figsize=(9.0, 10.4), layout="constrained")
+    ax1, ax2, ax3, ax4 = fig.subplots(4, 1, sharex=True, height_ratios=[1.0, 1.0, 1.0, 0.6])
     ax1.plot(t, err_max, color="C0", lw=1.4, label="max over agents")
     ax1.plot(t, err_rms, color="C2", lw=1.2, label="rms over agents")
     ax1.axhline(run.scenario.stop.formation_tolerance, color="0.4", ls=":", lw=1.0,
@@ -715,18 +717,35 @@ def plot_errors(run: _Run, path: Path) -> Path:
         ax3.plot(t, np.where(np.isfinite(sep), sep, np.nan), color="C0", lw=1.2, label="nearest other agent")
         ax3.axhline(2 * lim.agent_radius, color="C0", ls=":", lw=1.0, label="agent–agent contact")
     ax3.set_ylabel("clearance")
-    ax3.set_xlabel("tick k")
+    _reversals(ax4, run)
+    ax4.set_xlabel("tick k")
     for ax in (ax1, ax2, ax3):
         ax.set_yscale("log")
         ax.grid(True, which="major", alpha=0.3)
         ax.grid(True, which="minor", alpha=0.08)
     _event_marks(ax1, ax2, ax3, run)
-    for ax in (ax1, ax2, ax3):
+    for ax in (ax1, ax2, ax3, ax4):
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     span = max(int(t[-1] - t[0]), 1)
-    ax3.set_xlim(t[0], t[0] + span * 1.015)  # a little room so a line at the last tick shows
+    ax4.set_xlim(t[0], t[0] + span * 1.015)  # a little room so a line at the last tick shows
     fig.suptitle(f"{run.scenario.name}: errors and clearances ({run.status()})")
     return _save(fig, path)
+
+
+def _reversals(ax: Axes, run: _Run) -> None:
+    """The oscillation panel: for the worst agent, the share of its last ``OSCILLATION_WINDOW`` steps
+    that reversed (the verdict's figure, tick by tick), and the verdict's threshold."""
+    traj, lim = run.traj, run.scenario.limits
+    rev = step_reversals(traj.q, traj.alive, lim.v_max * lim.dt).astype(float)
+    if len(rev):
+        window = np.ones(OSCILLATION_WINDOW) / OSCILLATION_WINDOW
+        trailing = np.stack([np.convolve(rev[:, i], window)[: len(rev)] for i in range(rev.shape[1])], axis=1)
+        ax.plot(traj.tick[2:], trailing.max(axis=1), color="C4", lw=1.3,
+                label=f"worst agent: share of its last {OSCILLATION_WINDOW} steps reversed")
+    ax.axhline(OSCILLATION_SHARE, color="0.4", ls=":", lw=1.0, label=f"oscillating from {OSCILLATION_SHARE:.0%}")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_ylabel("reversals")
+    ax.grid(True, alpha=0.3)
 
 
 def _event_marks(ax1: Axes, ax2: Axes, ax3: Axes, run: _Run) -> None:

@@ -17,7 +17,7 @@ import numpy as np
 from licm_swarm import geometry
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
-from licm_swarm.supervisor.figures import tick_figures
+from licm_swarm.supervisor.figures import step_reversals, tick_figures
 
 # colours (RGBA): agent states, link states
 LEADER = (214, 39, 40, 255)
@@ -266,6 +266,7 @@ class Timelines:
     unaccounted: np.ndarray | None  # cumulative sent - dropped - delivered - late: incidental loss + in flight
     link_injected: np.ndarray | None  # (B, E2) cumulative, per directed graph edge
     link_unaccounted: np.ndarray | None
+    reversals: np.ndarray | None = None  # (B,) agents whose step reversed, seen at that tick (supervisor.figures)
 
 
 class TimelineState:
@@ -277,6 +278,8 @@ class TimelineState:
         self.dropped = np.zeros((n, n), dtype=np.int64)
         self.delivered = np.zeros((n, n), dtype=np.int64)
         self.late_links = np.zeros((n, n), dtype=np.int64)
+        self.last_q = np.zeros((0, n, 2))  # the batch before's last two ticks: the steps that a reversal compares
+        self.last_alive = np.zeros((0, n), dtype=bool)
 
 
 def directed_edges(edges: np.ndarray) -> np.ndarray:
@@ -307,11 +310,16 @@ def timelines(static: RunStatic, ticks: SwarmTicks, state: TimelineState) -> Tim
             state.sent, state.dropped, state.delivered, state.late_links = sent[-1], dropped[-1], delivered[-1], late_c[-1]
     else:
         lam[:] = np.nan
+    q = np.concatenate([state.last_q, ticks.q])
+    alive = np.concatenate([state.last_alive, ticks.alive])
+    rev = step_reversals(q, alive, static.scenario.limits.v_max * static.scenario.limits.dt).sum(axis=1).astype(float)
+    reversals = np.concatenate([np.full(len(ticks) - len(rev), np.nan), rev])  # a run's first two ticks have no step pair
+    state.last_q, state.last_alive = q[-2:], alive[-2:]
     late_cum = state.late + np.cumsum(ticks.late_cmds.astype(np.int64))
     if len(late_cum):
         state.late = int(late_cum[-1])
     return Timelines(fig.formation_error, fig.leader_distance, fig.goal, obs, sep, lam, late_cum.astype(float),
-                     injected, unaccounted, link_inj, link_un)
+                     injected, unaccounted, link_inj, link_un, reversals)
 
 
 def fault_active(windows: list[FaultWindow], tick: np.ndarray) -> np.ndarray:

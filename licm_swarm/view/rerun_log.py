@@ -59,6 +59,7 @@ def log_static(rec: rr.RecordingStream, static: RunStatic) -> None:
     rec.log("swarm/agents", rr.Points2D.from_fields(labels=[str(i + 1) for i in range(n)], show_labels=n <= 30), static=True)
     rec.log("plots/formation/formation_error", rr.SeriesLines(colors=[31, 119, 180], names="formation error (max)"), static=True)
     rec.log("plots/formation/leader_distance", rr.SeriesLines(colors=[214, 39, 40], names="leader to goal"), static=True)
+    rec.log("plots/oscillation/reversals", rr.SeriesLines(colors=[148, 103, 189], names="agents reversing their step"), static=True)
     rec.log("plots/clearance/obstacle", rr.SeriesLines(colors=[0, 0, 0], names="nearest obstacle"), static=True)
     rec.log("plots/clearance/agent", rr.SeriesLines(colors=[31, 119, 180], names="nearest other agent"), static=True)
     rec.log("plots/network/lambda2", rr.SeriesLines(colors=[148, 103, 189], names="λ₂ delivered graph"), static=True)
@@ -137,6 +138,8 @@ class RerunLogger:
             positions=tl.goal, colors=[frames.TARGET] * b, radii=[0.1] * b).partition([1] * b))
         _scalar(rec, "plots/formation/formation_error", t, tl.formation_error)
         _scalar(rec, "plots/formation/leader_distance", t, tl.leader_distance)
+        if tl.reversals is not None:
+            _scalar(rec, "plots/oscillation/reversals", t, tl.reversals)
         _scalar(rec, "plots/clearance/obstacle", t, tl.obstacle_clearance)
         _scalar(rec, "plots/clearance/agent", t, tl.agent_separation)
         _scalar(rec, "plots/network/lambda2", t, tl.lambda2)
