@@ -64,12 +64,11 @@ class AgentBrain:
         self.form = form
         self.params = LawParams.from_scenario(scenario)
         self.stale_after = scenario.channel.stale_after
-        self.neighbours = [int(j) for j in form.neighbours[self.i]]
+        self.repair = scenario.agents.repair
+        self.neighbours: list[int] = []
         # d_j - d_i per consensus neighbour, as the batch path computes it
         self.offset_diff: dict[int, tuple[float, float]] = {}
-        for j in self.neighbours:
-            dx, dy = (form.offsets[j] - form.offsets[self.i]).tolist()
-            self.offset_diff[j] = (dx, dy)
+        self._set_neighbours(form.neighbours[self.i])
         self.target = tuple(form.target.tolist())
         self.failover = scenario.agents.failover
         self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
@@ -95,6 +94,13 @@ class AgentBrain:
             return self.form.leader
         return max(j for j in range(self.form.n) if j not in self.dead or j == self.i)
 
+    def _set_neighbours(self, neighbours: tuple[int, ...]) -> None:
+        self.neighbours = [int(j) for j in neighbours]
+        self.offset_diff = {}
+        for j in self.neighbours:
+            dx, dy = (self.form.offsets[j] - self.form.offsets[self.i]).tolist()
+            self.offset_diff[j] = (dx, dy)
+
     def on_membership(self, agent_id: int, up: bool) -> None:
         j = agent_id - 1
         if 0 <= j < self.form.n and j != self.i:
@@ -102,6 +108,9 @@ class AgentBrain:
             if not up:
                 self.table.pop(j, None)  # its messages stopped: drop it now, not after stale_after
                 self.history.pop(j, None)
+            now = self.form.neighbours_in_effect(self.i, self.dead, self.repair)
+            if list(now) != self.neighbours:
+                self._set_neighbours(now)
 
     def on_state(self, msg: wire.StateMsg) -> dict | None:
         """Tick 0 only: remember the first pose and return the first pose broadcast."""

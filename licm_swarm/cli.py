@@ -122,6 +122,15 @@ def validate(
     """Print the resolved scenario (JSON), or the one-line error."""
     scenario = load_scenario(None, file, None, set_)
     typer.echo(json.dumps(scenario_to_dict(scenario), indent=2))
+    _warn(scenario)
+
+
+def _warn(scenario: Scenario) -> None:
+    """Say, before a run, what in the scenario keeps it from working (stderr; the run still goes)."""
+    from licm_swarm.supervisor.results import scenario_warnings
+
+    for line in scenario_warnings(scenario):
+        typer.echo(line, err=True)
 
 
 @app.command()
@@ -148,6 +157,7 @@ def sim(
         source = f"--config {config}" if config is not None else "the scenario"
         fail(f"sim: the in-process engine has an ideal channel and no processes, it cannot model {', '.join(unmodelled)}; "
              f"run it with: licm-swarm up {source}")
+    _warn(scenario)
     live = _live_view(scenario, view)
     _replace_out(out, force)
     try:
@@ -323,10 +333,7 @@ def up(
     _check_out(out, force)
     scenario = _scenario_with_faults(shape, agents, config, set_, clock, rate, delay, jitter, loss, burst, partition, kill, freeze,
                                      restart_after, failover)
-    from licm_swarm import feasibility
-
-    for line in feasibility.warnings(scenario):
-        typer.echo(line, err=True)
+    _warn(scenario)
     outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)
     if secure:  # the scenario's [zenoh] endpoints too
         _up_secure_checks(topology, list(outside["listen"]), list(outside["connect"]), wait_for, None, run_id)

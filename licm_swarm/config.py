@@ -56,6 +56,17 @@ class AgentsConfig(_Section):
         description="When the leader dies, the live agent with the highest id takes its role (beyond the paper).",
     )
 
+    start_jitter: float = Field(
+        0.0, ge=0, le=1e3,
+        description="Displace every initial position by a uniform draw in [-start_jitter, start_jitter] per axis, from "
+        "the scenario's seed (0: the starts as given): runs over seeds (sweep --repeats) then sample the starts.",
+    )
+    repair: bool = Field(
+        True,
+        description="An agent whose formation neighbours have all crashed takes every live agent as its neighbour "
+        "(offsets from the formation) until one of them is back (beyond the paper; false: the paper's fixed graph).",
+    )
+
     @model_validator(mode="after")
     def _check_shapes(self) -> AgentsConfig:
         n = len(self.initial)

@@ -190,7 +190,10 @@ def resolve(
                 raise ConfigError(f"--agents: the paper's {shape} has a fixed number of agents")
             data = paper_scenario_data(shape)
         elif shape in GENERATED_SHAPES:
-            data = generated_scenario_data(shape, agents if agents is not None else 8, spacing=spacing)
+            # the scenario's seed (a --set seed=...) drives the generated start, as it drives every draw
+            seed = apply_overrides({}, [o for o in overrides if o.replace(" ", "").startswith("seed=")]).get("seed", 0)
+            seed = seed if isinstance(seed, int) and seed >= 0 else 0  # a bad seed is validate's to refuse
+            data = generated_scenario_data(shape, agents if agents is not None else 8, spacing=spacing, seed=seed)
         else:
             raise ConfigError(f"unknown shape {shape!r}; choose one of {', '.join(SHAPES)}")
         source = f"--shape {shape}"

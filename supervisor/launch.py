@@ -155,6 +155,8 @@ class Supervisor:
         self.child_args: list[str] = []
         self.writer: RunWriter | None = None
         self.detections: list[dict[str, Any]] = []
+        self.dead: set[int] = set()  # 0-based ids the world reported down (the repair rule's input)
+        self.neighbours_now: dict[int, tuple[int, ...]] = {}  # consensus neighbours the repair rule changed
         self.observers: set[str] = set()  # outside sessions' liveliness tokens (--wait-for)
         self.faults = ProcessFaults(scenario.faults, self._signal_agent, self._restart_agent, self._log)
         self.fresh_secure: Path | None = None  # credentials made for this run only (up --secure)
@@ -461,6 +463,21 @@ class Supervisor:
             assert self.writer is not None  # detections come in while the run is recorded
             tick = self.writer.last_tick or 0
         self._log(kind, tick, **fields)
+        if by == "world":  # the world's word decides membership once (the supervisor's token count says it too)
+            self._repairs(agent, kind == "agent_down", tick)
+
+    def _repairs(self, agent: int, down: bool, tick: int) -> None:
+        """The agents whose consensus neighbours change with this membership change (the repair rule of
+        :meth:`Formation.neighbours_in_effect`, which every agent applies to the same liveliness events)."""
+        (self.dead.add if down else self.dead.discard)(agent - 1)
+        for i in range(self.form.n):
+            if i in self.dead:
+                continue
+            now = self.form.neighbours_in_effect(i, self.dead, self.scenario.agents.repair)
+            if now != self.neighbours_now.get(i, self.form.neighbours[i]):
+                self.neighbours_now[i] = now
+                self._log("graph_repair", tick, agent=i + 1, neighbours=[j + 1 for j in now],
+                          formation=[j + 1 for j in self.form.neighbours[i]])
 
     def _finish(self, writer: RunWriter, links: LinkStats, reason: str, status: dict) -> int:
         n = self.form.n

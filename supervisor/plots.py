@@ -51,8 +51,8 @@ from licm_swarm.config import Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors_batch
 from licm_swarm.proc import die_with_parent
-from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
 from licm_swarm.supervisor.figures import OSCILLATION_SHARE, OSCILLATION_WINDOW, step_reversals
+from licm_swarm.supervisor.results import Trajectory, load_trajectory, read_events
 
 DPI = 130
 LEADER_COLOR = "#d62728"
@@ -345,7 +345,7 @@ class _Run:
         return out
 
     def edges(self) -> list[tuple[int, int]]:
-        return [(int(i), int(j)) for i, j in zip(self.form.edge_i, self.form.edge_j) if i < j]
+        return sorted({(int(min(i, j)), int(max(i, j))) for i, j in zip(self.form.edge_i, self.form.edge_j)})
 
     def status(self) -> str:
         m = self.metrics

@@ -248,6 +248,14 @@ def csv_rows(batch: TickBatch, template: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def scenario_warnings(scenario: Scenario) -> list[str]:
+    """What in the scenario keeps it from working, one line each: its channel (:mod:`licm_swarm.feasibility`),
+    its formation graph and gains (:mod:`licm_swarm.stability`)."""
+    from licm_swarm import feasibility, stability
+
+    return feasibility.warnings(scenario) + stability.warnings(scenario)
+
+
 class RunWriter:
     """Streams one run to its directory in batches of ticks; :meth:`close` writes the rest and the metrics."""
 
@@ -291,6 +299,10 @@ class RunWriter:
         self.arrival_tick: int | None = None
         self._goal = self.form.target.copy()  # the leader's goal in effect at the last written tick
         self.closed = False
+        from licm_swarm import feasibility, stability
+
+        self._graph = stability.report(scenario)
+        self._warnings = feasibility.warnings(scenario) + stability.warnings(scenario, self._graph)
 
     @property
     def last_tick(self) -> int | None:
@@ -481,6 +493,8 @@ class RunWriter:
             "collisions": self.collisions,
             "srm_triggers": int(self.srm_triggers.sum()),
             "srm_triggers_per_agent": {str(i + 1): int(v) for i, v in enumerate(self.srm_triggers)},
+            "graph": self._graph.as_dict(),
+            "warnings": self._warnings,
             "wall_time_s": round(time.time() - self._t0, 3),
         }
 

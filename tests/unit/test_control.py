@@ -8,7 +8,6 @@ equations are cited by number (5 attraction, 7/14 repulsion, 9 SRM, 12 consensus
 from __future__ import annotations
 
 import dataclasses
-
 import math
 
 import numpy as np
