@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from licm_swarm.config import Scenario
+from licm_swarm.formation import Formation
 
 # formations up to this many agents get the exact spectral radius ((w + 1) N states); larger ones the Gershgorin bound
 EXACT_MAX_AGENTS = 150
@@ -154,6 +155,22 @@ def report(scenario: Scenario) -> GraphReport:
     )
 
 
+def blocked_places(scenario: Scenario) -> list[tuple[int, int, float]]:
+    """(agent, obstacle, distance), 1-based: the followers whose place at the target lies within rho_m of an
+    obstacle - its repulsion holds them off their place, so the formation may never settle within tolerance."""
+    form = Formation.from_scenario(scenario)
+    if not len(form.obstacles):
+        return []
+    places = form.target + form.offsets - form.offsets[form.leader]
+    d = np.linalg.norm(places[:, None, :] - form.obstacles[None, :, :], axis=2)
+    out = []
+    for i in range(form.n):
+        j = int(np.argmin(d[i]))
+        if i != form.leader and d[i, j] < scenario.gains.rho_m:
+            out.append((i + 1, j + 1, float(d[i, j])))
+    return out
+
+
 def _ids(ids: list[int]) -> str:
     return ", ".join(str(i) for i in ids[:10]) + (f" and {len(ids) - 10} more" if len(ids) > 10 else "")
 
@@ -168,6 +185,13 @@ def warnings(scenario: Scenario, rep: GraphReport | None = None) -> list[str]:
     if rep.unreached:
         out.append(f"warning: agents.adjacency: agent{'s' if len(rep.unreached) > 1 else ''} {_ids(rep.unreached)} "
                    "are linked to the leader by no chain of neighbours (the graph is not connected): they cannot follow it")
+    blocked = blocked_places(scenario)
+    if blocked:
+        agent, obstacle, dist = min(blocked, key=lambda b: b[2])
+        others = f" (and {len(blocked) - 1} more)" if len(blocked) > 1 else ""
+        out.append(f"warning: agents.offsets: agent {agent}'s place at the target lies {dist:.2f} from obstacle {obstacle}, "
+                   f"within rho_m = {scenario.gains.rho_m:g}{others}: its repulsion holds the agent off its place and the "
+                   "formation may never settle (stop.formation_tolerance)")
     if not rep.stable:
         i = rep.step_agent
         k, d = rep.gains[i - 1], rep.degree[i - 1]

@@ -5,8 +5,8 @@ The family: the paper's three scenarios; every generator (polygon, line, wedge, 
 graph kinds ring, ring + leader-to-all, complete, star (leader at the centre), wheel, k-nearest
 (k = 3) and a connected random geometric graph, each in the paper's field, an empty field and a
 seeded field of scattered obstacles.  Each runs in the in-process engine with
-``k_max = max(800, 3 d0 / leader_speed)`` (``d0`` the longest journey of an agent, from its start to
-its place at the target: three times the ticks it needs at the leader's bounded speed, for the
+``k_max = max(800, 4 d0 / leader_speed)`` (``d0`` the longest journey of an agent, from its start to
+its place at the target: four times the ticks it needs at the leader's bounded speed, for the
 waiting, the detours and the settling).
 
 ``python -m tests.graph_family --write`` regenerates the table of docs/graphs.md (both laws).
@@ -119,7 +119,7 @@ def k_max_for(data: dict[str, Any]) -> int:
     sc = validate(data)
     form = Formation.from_scenario(sc)
     d0 = float(np.linalg.norm(form.initial - (form.target + form.offsets), axis=1).max())
-    return max(800, math.ceil(3 * d0 / sc.control.leader_speed))
+    return max(800, math.ceil(4 * d0 / sc.control.leader_speed))
 
 
 def cases() -> Iterator[Case]:
