@@ -140,9 +140,12 @@ def transit(scenario: Scenario, ticks: np.ndarray, figures: TickFigures) -> dict
 # and forth (a period-2 cycle), not of a turn, of a stop or of an obstacle's slow push.
 REVERSAL_SPEED = 0.5  # share of v_max
 REVERSAL_COS = -0.5  # cos 120 degrees
-# the run's verdict: an agent whose steps reverse in this share of the last OSCILLATION_WINDOW ticks is oscillating
+# the run's verdict: an agent whose steps reverse in this share of the last OSCILLATION_WINDOW ticks is
+# oscillating; so is one that moved at over REVERSAL_SPEED of v_max on average over them but got less
+# than WANDER_NET of that distance away from where it was (ringing slower than period 2, as under loss and delay)
 OSCILLATION_WINDOW = 50
 OSCILLATION_SHARE = 0.25
+WANDER_NET = 0.25
 
 
 def step_reversals(q: np.ndarray, alive: np.ndarray, step_limit: float) -> np.ndarray:
@@ -171,8 +174,15 @@ def oscillation(q: np.ndarray, alive: np.ndarray, v_max: float, dt: float) -> di
     tail, tail_live = rev[-OSCILLATION_WINDOW:], live[-OSCILLATION_WINDOW:]
     tail_share = np.where(tail_live.sum(axis=0) > 0, tail.sum(axis=0) / np.maximum(tail_live.sum(axis=0), 1), 0.0)
     full = len(tail) >= OSCILLATION_WINDOW
-    oscillating = [i + 1 for i in np.flatnonzero(full & (tail_share >= OSCILLATION_SHARE) & alive[-1]).tolist()]
-    effort = geometry.norm2(np.diff(q, axis=0)).sum(axis=0) if len(q) > 1 else np.zeros(n)
+    steps = geometry.norm2(np.diff(q, axis=0)) if len(q) > 1 else np.zeros((0, n))
+    last = q[-OSCILLATION_WINDOW - 1:]
+    path = steps[-OSCILLATION_WINDOW:].sum(axis=0)
+    net = geometry.norm2(last[-1] - last[0]) if len(last) else np.zeros(n)
+    wandering = (path >= REVERSAL_SPEED * v_max * dt * OSCILLATION_WINDOW) & (net < WANDER_NET * path)
+    if len(alive) > OSCILLATION_WINDOW:
+        wandering &= alive[-OSCILLATION_WINDOW - 1:].all(axis=0)
+    oscillating = [i + 1 for i in np.flatnonzero(full & ((tail_share >= OSCILLATION_SHARE) | wandering) & alive[-1]).tolist()]
+    effort = steps.sum(axis=0)
     return {
         "chatter": {str(i + 1): round(float(v), 6) for i, v in enumerate(share)},
         "chatter_max": round(float(share.max()), 6) if n else 0.0,
@@ -191,5 +201,8 @@ def verdict(metrics: dict[str, object]) -> str:
     shares = metrics.get("oscillating_share") or {}
     worst = max(float(v) for v in shares.values()) if isinstance(shares, dict) and shares else 0.0
     who = ", ".join(str(i) for i in oscillating[:8]) + (" ..." if len(oscillating) > 8 else "")
-    return (f"oscillating ({reason}): agent{'s' if len(oscillating) > 1 else ''} {who} reversed their step in up to "
-            f"{worst:.0%} of the last {OSCILLATION_WINDOW} ticks")
+    if worst >= OSCILLATION_SHARE:
+        return (f"oscillating ({reason}): agent{'s' if len(oscillating) > 1 else ''} {who} reversed their step in up to "
+                f"{worst:.0%} of the last {OSCILLATION_WINDOW} ticks")
+    return (f"oscillating ({reason}): agent{'s' if len(oscillating) > 1 else ''} {who} kept moving at speed over the last "
+            f"{OSCILLATION_WINDOW} ticks without settling")

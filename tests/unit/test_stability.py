@@ -126,3 +126,16 @@ def test_the_repair_rule_adopts_the_live_agents_and_gives_way_back():
     assert form.neighbours_in_effect(0, {1}, repair=True) == (1, 5)  # one neighbour left: as the formation says
     assert form.neighbours_in_effect(0, {1, 5}, repair=True) == (2, 3, 4)
     assert form.neighbours_in_effect(0, {1, 5}, repair=False) == (1, 5)
+
+
+def test_ringing_slower_than_period_two_is_oscillating_too():
+    v = 0.1
+    t = np.arange(200)
+    angle = t * v / 0.3  # a circle of radius 0.3 at v_max: fast, going nowhere, never reversing
+    circling = (0.3 * np.stack([np.cos(angle), np.sin(angle)], axis=1))[:, None, :]
+    travelling = np.stack([t * v, np.zeros(200)], axis=1)[:, None, :]
+    q = np.concatenate([circling, travelling], axis=1)
+    alive = np.ones((200, 2), dtype=bool)
+    osc = oscillation(q, alive, v, 1.0)
+    assert osc["chatter"]["1"] == 0.0 and osc["oscillating"] == [1]
+    assert "without settling" in verdict({"reason": "k_max", **osc})
