@@ -6,7 +6,10 @@ refactoring; they cover ``trajectory.csv``, ``links.csv``, every array of ``traj
 without its wall-clock, timing and process fields. The headings alone were regenerated once, when
 they moved from numpy's arctan2 (chosen by the CPU's instruction sets: the stored headings differed
 in the last bit from a fresh machine's, whose numpy agreed with the C library) to the C library's atan2;
-every other digest is the one made before the refactoring. Regenerate them (only when an output is meant
+the metrics alone once more, when metrics.json gained the oscillation figures (``chatter``,
+``control_effort``, ``oscillating``), the formation graph's (``graph``) and the ``warnings`` (without
+those keys the new runs' metrics had the stored digest). Every other digest is the one made before the
+refactoring. Regenerate them (only when an output is meant
 to change) with ``./run python -m tests.e2e.test_digests --write``.
 """
 
