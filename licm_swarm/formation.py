@@ -11,7 +11,6 @@ import numpy as np
 
 from licm_swarm.config import Scenario
 
-
 # the stream of the start jitter's draws, apart from the channel's (the same seed must not couple them)
 START_STREAM = 0x5354
 

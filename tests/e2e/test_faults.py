@@ -189,3 +189,20 @@ def test_sweep_grid_completes_and_renders(run_cli, tmp_path):
     assert (out / "sweep.png").stat().st_size > 20_000
     cells = [p for p in out.iterdir() if p.is_dir()]
     assert len(cells) == 9 and all((c / "metrics.json").exists() for c in cells)
+
+
+@pytest.mark.parametrize("repair", [True, False])
+def test_an_agent_whose_neighbours_all_crash_adopts_the_live_agents_unless_told_not_to(run_cli, tmp_path, repair):
+    # the hexagon's ring: agent 1's neighbours are 2 and 6 (the leader); both are killed
+    out = tmp_path / f"repair-{repair}"
+    code, text = up(run_cli, out, "--shape", "hexagon", "--kill", "2@150", "--kill", "leader@250",
+                    "--set", f"agents.repair={str(repair).lower()}")
+    m = metrics(out)
+    repairs = events(out, "graph_repair")
+    if repair:
+        assert code == 0 and m["arrived"], text
+        assert [(e["agent"], e["neighbours"], e["formation"]) for e in repairs] == [(1, [3, 4, 5], [2, 6])]
+        assert 250 <= repairs[0]["tick"] < 270  # when the world saw the leader go
+    else:
+        assert code == 1 and not m["arrived"] and repairs == [], text
+        assert m["formation_error_max"] > 5.0  # agent 1 left where its last neighbour died

@@ -303,3 +303,28 @@ def test_roles_running_another_scenario_are_refused_with_one_line_naming_both(tm
     assert code in (2, 3), stderr  # supervise: refused (2), or the roles were gone before it looked (3)
     assert (code == 2) == bool(refusals["supervisor"])
     assert not (tmp_path / "run").exists()  # the run never started
+
+
+def test_gains_that_leave_the_unit_circle_are_warned_and_the_cycle_is_the_verdict(tmp_path):
+    # a pentagon whose leader is linked to all: kappa 0.4 x degree 4 = 1.6, given explicitly
+    edges = "agents.edges=[[1,2],[2,3],[3,4],[4,5],[5,1],[5,2],[5,3]]"
+    config = tmp_path / "pentagon.toml"
+    shape = [*CLI, "sim", "--shape", "polygon", "--agents", "5", "--set", edges, "--no-plots"]
+    res = subprocess.run([*shape, "--set", "gains.kappa=0.4", "--set", "stop.k_max=700", "--out", str(tmp_path / "fixed")],
+                         capture_output=True, text=True, start_new_session=True, timeout=240)
+    assert res.returncode == 1
+    assert "warning: gains.kappa: gain 0.4 x degree 4 x dt 1 = 1.6 at agent 5" in res.stderr
+    assert "not arrived: oscillating (k_max): agent 5 reversed their step" in res.stdout
+    m = json.loads((tmp_path / "fixed" / "metrics.json").read_text())
+    assert m["oscillating"] == [5] and not m["graph"]["stable"] and m["graph"]["spectral_radius"] > 1
+    assert m["warnings"] and m["warnings"][0].startswith("warning: gains.kappa")
+    # the same graph with the law's own gains: capped by degree, stable, arrived, nothing to say
+    res = subprocess.run([*shape, "--set", "stop.k_max=700", "--out", str(tmp_path / "capped")], capture_output=True, text=True,
+                         start_new_session=True, timeout=240)
+    assert res.returncode == 0 and "warning" not in res.stderr, res.stderr
+    m = json.loads((tmp_path / "capped" / "metrics.json").read_text())
+    assert m["arrived"] and m["oscillating"] == [] and m["graph"]["stable"] and m["warnings"] == []
+    config.write_text((REPO / "configs/triangle.toml").read_text())
+    res = subprocess.run([*CLI, "validate", str(config), "--set", "agents.adjacency=[[0,1,0],[1,0,0],[0,0,0]]"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "agents 1, 2 are linked to the leader by no chain" in res.stderr, res.stderr
