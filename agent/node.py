@@ -73,6 +73,9 @@ class AgentBrain:
         self.failover = scenario.agents.failover
         self.dead: set[int] = set()  # 0-based ids whose liveliness token went away
         self.table: dict[int, tuple[int, int, tuple[float, float]]] = {}  # sender -> (tick, seq, q)
+        # sender -> how many ticks old its newest pose was when it arrived (0 unless the channel delays)
+        self.lag: dict[int, int] = {}
+        self.hold_delayed = scenario.control.delayed_neighbours == "hold"
         # consensus neighbour -> its received broadcasts (tick, x, y), ascending, within the velocity window
         self.history: dict[int, list[tuple[int, float, float]]] = {}
         self.window = self.params.velocity_window if self.params.feedforward else 0
@@ -108,6 +111,7 @@ class AgentBrain:
             if not up:
                 self.table.pop(j, None)  # its messages stopped: drop it now, not after stale_after
                 self.history.pop(j, None)
+                self.lag.pop(j, None)
             now = self.form.neighbours_in_effect(self.i, self.dead, self.repair)
             if list(now) != self.neighbours:
                 self._set_neighbours(now)
@@ -140,6 +144,7 @@ class AgentBrain:
         refused = []
         me, n, tick = self.i, self.form.n, self.tick  # locals: read once per delivered row
         remember = self.offset_diff if self.window else {}  # consensus neighbours whose history is kept
+        lag = self.lag
         for row, (sender, k, seq, x, y) in enumerate(msg.poses):
             j = sender - 1
             if j == me or j >= n or k > tick:
@@ -149,6 +154,7 @@ class AgentBrain:
             held = table.get(j)
             if held is None or held[0] <= k:
                 table[j] = (k, seq, (x, y))
+                lag[j] = tick - k
             if j in remember:
                 self._remember(j, k, x, y)
         inputs = self.inputs()
@@ -191,6 +197,10 @@ class AgentBrain:
             if current and k < self.tick:
                 continue
             v = velocity_estimate(self.history[j], self.window, self.dt) if j in self.history else None
+            if v is not None and self.hold_delayed and k < self.tick and self.lag.get(j, 0) > 0:
+                # a neighbour heard through a delay is taken as heard: neither moved on by its velocity
+                # nor copied, so the step stays a convex combination of poses (docs/graphs.md)
+                v = None
             if v is not None:  # only with a velocity window (the licm law's feed-forward)
                 velocities.append(v)
                 if k < self.tick:  # a late or lost broadcast: where the neighbour is now, at its estimated velocity

@@ -152,6 +152,13 @@ class ControlConfig(_Section):
         2, ge=0, le=1000,
         description="licm: a neighbour's velocity is estimated over at most this many ticks of its broadcasts (0: no feed-forward).",
     )
+    delayed_neighbours: Literal["hold", "extrapolate"] = Field(
+        "hold",
+        description="licm: a neighbour whose newest pose arrived late (a delayed channel) is taken as heard: no "
+        "extrapolation, no velocity copy, so the consensus step stays a convex combination and settles under any "
+        "delay ('hold'); or moved on by its estimated velocity and copied ('extrapolate', the earlier law). A pose "
+        "lost on an undelayed channel is extrapolated either way.",
+    )
     feedforward_gain: float = Field(
         0.95, ge=0, le=1,
         description="licm: weight of the neighbours' mean velocity in a follower's command (0: no feed-forward); "

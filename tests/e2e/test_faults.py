@@ -206,3 +206,13 @@ def test_an_agent_whose_neighbours_all_crash_adopts_the_live_agents_unless_told_
     else:
         assert code == 1 and not m["arrived"] and repairs == [], text
         assert m["formation_error_max"] > 5.0  # agent 1 left where its last neighbour died
+
+
+def test_loss_and_delay_together_settle_at_the_target(run_cli, tmp_path):
+    # a delayed neighbour is taken as heard (control.delayed_neighbours = "hold"): the consensus stays a
+    # convex combination and the formation settles; extrapolated, it rang at v_max at the target
+    out = tmp_path / "loss-delay"
+    code, text = up(run_cli, out, "--shape", "hexagon", "--loss", "0.3", "--delay", "2")
+    m = metrics(out)
+    assert code == 0 and m["arrived"] and m["oscillating"] == [], text
+    assert m["transit_formation_error_max"] < 5.026 / 2  # below half the paper law's on the same channel

@@ -345,15 +345,29 @@ def test_velocity_estimates_come_from_the_received_broadcasts(triangle):
     assert paper.history == {} and paper.inputs().velocities == []
 
 
-def test_a_late_neighbour_is_placed_where_its_velocity_says_it_is_now(triangle):
+@pytest.mark.parametrize("mode", ["hold", "extrapolate"])
+def test_a_neighbour_heard_through_a_delay_is_taken_as_heard_unless_told_to_extrapolate(mode):
     # broadcasts of ticks 0..2 arrive with a delay of 3 ticks: at tick 5 the newest is tick 2
-    brain = AgentBrain(triangle, 1)
+    brain = AgentBrain(resolve(shape="triangle", overrides=[f"control.delayed_neighbours={mode}"]), 1)
     brain.on_state(state(brain, 0))
     for k in range(6):
         sent = k - 3
         brain.on_rx(rx(brain, k, poses=[(2, sent, sent + 1, -2.5 + 0.1 * sent, -4.0)] if sent >= 0 else []))
-    x, y = brain.inputs().nbr[0][:2]
-    assert (x, y) == pytest.approx((-2.5 + 0.1 * 5, -4.0))  # seen at tick 2, moved on 3 ticks at 0.1
+    inp = brain.inputs()
+    if mode == "hold":  # as heard, and not copied: the step stays a convex combination of poses
+        assert inp.nbr[0][:2] == pytest.approx((-2.5 + 0.1 * 2, -4.0)) and inp.velocities == []
+    else:  # seen at tick 2, moved on 3 ticks at 0.1, and copied
+        assert inp.nbr[0][:2] == pytest.approx((-2.5 + 0.1 * 5, -4.0)) and inp.velocities == [pytest.approx((0.1, 0.0))]
+
+
+def test_a_pose_lost_on_an_undelayed_channel_is_placed_where_its_velocity_says_it_is_now(triangle):
+    # ticks 0..2 arrive on time, then agent 2's broadcasts are lost: at tick 5 its newest is tick 2
+    brain = AgentBrain(triangle, 1)
+    brain.on_state(state(brain, 0))
+    for k in range(6):
+        brain.on_rx(rx(brain, k, poses=[(2, k, k + 1, -2.5 + 0.1 * k, -4.0)] if k <= 2 else []))
+    inp = brain.inputs()
+    assert inp.nbr[0][:2] == pytest.approx((-2.5 + 0.1 * 5, -4.0)) and len(inp.velocities) == 1
 
 
 def test_the_leader_waits_only_for_neighbours_it_hears_now(triangle):
