@@ -288,7 +288,9 @@ def stress_response(
       falls into in front of an obstacle, where the resultant never gets small.
 
     Gamma then stays on for ``srm_hold`` ticks in a fixed direction - the goal force turned +90
-    degrees, which breaks the symmetry of a collinear attraction/repulsion pair.
+    degrees, which breaks the symmetry of a collinear attraction/repulsion pair.  The ``licm`` law
+    releases it earlier, at the first tick no repulsion acts: the agent is past the obstacle, and
+    going on sideways would only take it out of its place.
 
     Returns
     -------
@@ -322,6 +324,8 @@ def stress_response(
     direction = np.where(triggered[:, None], perpendicular, state.direction)
     hold = np.where(triggered, params.srm_hold, hold)
     stuck = np.where(triggered, 0, stuck)
+    if params.law != "paper":  # released once the agent is clear of every source of repulsion
+        hold = np.where(~triggered & (norm2(repulsive) == 0.0), 0, hold)
     active = hold > 0
     gamma = np.where(active[:, None], params.srm_magnitude * direction, 0.0)
     return gamma, SrmState(stuck, hold, direction, anchor, age, repelled), triggered
@@ -425,7 +429,9 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
         # (a second saturation of an already bounded pull could move its last bit: only with Gamma on)
         detour = np.where((srm.hold > 0)[:, None], saturate(pull + gamma, params.leader_speed), pull)
         lead_u = detour + kappa * c + repulsive
-        u = saturate(np.where(leader, lead_u, goal + repulsive + gamma), params.v_max)
+        # a follower's kick is bounded as the leader's is: its detour no faster than the formation moves
+        kick = np.where((srm.hold > 0)[:, None], saturate(gamma, params.leader_speed), gamma)
+        u = saturate(np.where(leader, lead_u, goal + repulsive + kick), params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive, (tx, ty))
 
 
@@ -566,6 +572,8 @@ def one_agent_command(
             denom = goal_norm if goal_norm > 0 else 1.0
             dirx, diry = -gy / denom, gx / denom
             hold, stuck = p.srm_hold, 0
+        elif p.law != "paper" and not _norm(rx, ry) > 0.0:
+            hold = 0
         gamx, gamy = (p.srm_magnitude * dirx, p.srm_magnitude * diry) if hold > 0 else (0.0, 0.0)
         state = SrmOne(stuck, hold, (dirx, diry), (anx, any_), age, repelled)
     else:
@@ -573,6 +581,10 @@ def one_agent_command(
     if is_leader and p.law != "paper":  # the batch path's order: (sat(pull + Gamma) + k c) + repulsion
         bx, by = saturate_one(px + gamx, py + gamy, p.leader_speed) if state.hold > 0 else (px, py)
         u = saturate_one((bx + k * cx) + rx, (by + k * cy) + ry, p.v_max)
+    elif p.law != "paper":
+        if state.hold > 0:
+            gamx, gamy = saturate_one(gamx, gamy, p.leader_speed)
+        u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
     else:
         u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
     return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry), (tx, ty))
