@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from licm_swarm import engine, wire
+from licm_swarm import engine, stability, wire
 from licm_swarm.engine import TickRecord
 from licm_swarm.formation import Formation
 from licm_swarm.scenarios import resolve
@@ -143,6 +143,8 @@ class ReferenceWriter:
                 "leader": leader + 1, "alive": [int(i) + 1 for i in np.flatnonzero(alive)],
                 "goal": self._figures[-1][3].tolist(), "final_goal_distance": self._figures[-1][4],
             }
+            alives = np.array([r.alive for r in self._rows], dtype=bool).reshape(len(qs), self.form.n)
+            final.update(figures.oscillation(qs, alives, lim.v_max, lim.dt))
             stop = self.scenario.stop
             arrived = bool(self._figures[-1][4] <= stop.arrival_tolerance
                            and (not len(live_err) or float(np.max(live_err)) <= stop.formation_tolerance))
@@ -167,6 +169,8 @@ class ReferenceWriter:
             "collision_limits": {"agent_obstacle": lim.agent_radius + lim.obstacle_radius, "agent_agent": 2 * lim.agent_radius},
             "collisions": self.collisions, "srm_triggers": int(self.srm_triggers.sum()),
             "srm_triggers_per_agent": {str(i + 1): int(v) for i, v in enumerate(self.srm_triggers)},
+            "graph": stability.report(self.scenario).as_dict(),
+            "warnings": results.scenario_warnings(self.scenario),
         }
 
     def close(self, complete: bool, reason: str) -> dict[str, Any]:
