@@ -37,6 +37,7 @@ from licm_swarm.proc import ChildProcess, process_age_s, settle_heap, stop_proce
 from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
+from licm_swarm.supervisor.spill import SPILL_DIR
 from licm_swarm.zsession import AccessRefused, Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
@@ -278,7 +279,7 @@ class Supervisor:
         writer = None if attach else self._open_writer()
         if self.options.view is not None and writer is not None:  # --view: the viewer, started with the run directory
             self.options.view.start(self.run_dir)
-        links = LinkStats(n)
+        links = LinkStats(n, self.run_dir / SPILL_DIR / "links")
         session = None
         reason = "interrupted"
         status: dict[str, Any] = {}
@@ -359,6 +360,7 @@ class Supervisor:
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
             return self._finish(writer, links, reason, status)
         finally:
+            links.close()  # written by _finish (or never): nothing of it outlives the run
             for s, h in previous.items():
                 signal.signal(s, h)
 

@@ -221,7 +221,7 @@ class LinkStats:
 
     FOLD_TICKS = 256
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, spill_dir: Path) -> None:
         self.n = n
         self._sent = np.zeros((n, n), dtype=np.int64)
         self._dropped = np.zeros((n, n), dtype=np.int64)
@@ -231,8 +231,9 @@ class LinkStats:
         self._uplink_late = np.zeros(n, dtype=np.int64)
         self._pending: list[tuple[int, dict[str, bytes]]] = []
         self._ticks: list[int] = []
-        # the per-tick (N, N) grids, on disk: in memory they grow with N^2 every tick
-        self._log = Spill(prefix="licm-links-")
+        # the per-tick (N, N) grids, on disk (the run directory's spill_dir; close removes it): in memory they
+        # grow with N^2 every tick
+        self._log = Spill(spill_dir)
 
     def add(self, tel: Telemetry) -> None:
         self._pending.append((tel.record.tick, tel.raw))
@@ -260,7 +261,8 @@ class LinkStats:
             total += add
         self._ticks += [p[0] for p in pending]
         # the per-tick sent / dropped / late grids are for the replay (links_ticks.npz, licm_swarm.view)
-        self._log.append({"in_range": in_range, "delivered": delivered, "age": age, "sent": sent, "dropped": dropped, "late": late})
+        self._log.append({"tick": np.array([p[0] for p in pending], dtype=np.int64),  # for repair (LinkStats.from_spill)
+                          "in_range": in_range, "delivered": delivered, "age": age, "sent": sent, "dropped": dropped, "late": late})
 
     @property
     def sent(self) -> np.ndarray:
@@ -360,6 +362,31 @@ class LinkStats:
                         "loss_rate": round(1 - (delivered[i, j] + late[i, j]) / sent[i, j], 6),
                     })
         return rows
+
+    def close(self) -> None:
+        """Delete the per-tick grids' files (once :meth:`write` has written them, or the run is abandoned)."""
+        self._log.close()
+
+    @classmethod
+    def from_spill(cls, n: int, spill_dir: Path) -> LinkStats | None:
+        """The links of a supervisor killed mid-run, from the per-tick grids it had spilled (None without
+        them): every tick up to its last fold; the per-link totals are the sums of those grids, and the
+        uplink counters (kept only in the supervisor's memory) are zero."""
+        spill = Spill.reopen(spill_dir)
+        if spill is None or not spill.rows:
+            return None
+        ticks = spill.column("tick")
+        grids = {name: spill.column(name) for name in ("sent", "dropped", "delivered", "late")}
+        if ticks is None or any(g is None or g.shape[1:] != (n, n) for g in grids.values()):
+            return None
+        links = cls(n, spill_dir)
+        links._log = spill
+        links._ticks = [int(t) for t in ticks]
+        for total, name in ((links._sent, "sent"), (links._dropped, "dropped"), (links._delivered, "delivered"), (links._late, "late")):
+            grid = grids[name]
+            assert grid is not None  # checked above
+            total += grid.sum(axis=0, dtype=np.int64)
+        return links
 
     def write(self, run_dir: Path, in_flight: np.ndarray | None = None) -> None:
         """``links.csv`` (per link totals), ``links.npz`` (per-tick in-range, delivered and age grids) and

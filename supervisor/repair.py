@@ -6,8 +6,14 @@ The supervisor streams ``trajectory.csv`` and ``events.jsonl`` as the run goes a
 while the files hold every tick up to the last batch.  Repair replays the streamed ticks through
 the run writer's own code (the same figures as a finished run: final and transit errors,
 clearances, collisions, SRM triggers from the ``srm_trigger`` events) and rewrites ``metrics.json``
-and ``trajectory.npz``; the run stays ``complete: false``, marked ``repaired: true``, and what
-only the supervisor knew (link statistics, process exit codes) stays as it was or absent.
+and ``trajectory.npz``; the run stays ``complete: false``, marked ``repaired: true``.  The link
+statistics come from the per-tick link grids the supervisor spilled into the run directory
+(``.spill/links``, up to its last fold of them): ``links.csv``, ``links.npz`` and
+``links_ticks.npz``, and their totals in the metrics (the uplink counters, kept only in the
+supervisor's memory, are zero).  What else only the supervisor knew (process exit codes) stays as
+it was or absent.  Repair removes the spill once it has used it.
+
+A complete run has nothing to repair: it is refused, and its files are left as they are.
 """
 
 from __future__ import annotations
@@ -22,7 +28,9 @@ import numpy as np
 
 from licm_swarm.config import ConfigError, load_json
 from licm_swarm.engine import TickRecord
+from licm_swarm.supervisor.monitor import LinkStats
 from licm_swarm.supervisor.results import RunWriter, _write_json, load_trajectory, read_events
+from licm_swarm.supervisor.spill import SPILL_DIR
 
 
 class RepairError(ValueError):
@@ -65,6 +73,12 @@ def repair(run_dir: Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     if not (run_dir / "scenario.json").exists() or not (run_dir / "trajectory.csv").exists():
         raise RepairError(f"{run_dir}: not a run directory (needs scenario.json and trajectory.csv)")
+    try:
+        old = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        old = {}
+    if old.get("complete") is True:
+        raise RepairError(f"{run_dir}: complete (its supervisor finished it): nothing to repair, left as it is")
     scenario = load_json(run_dir / "scenario.json")
     try:
         traj = load_trajectory(run_dir, streamed=True)
@@ -72,10 +86,6 @@ def repair(run_dir: Path) -> dict[str, Any]:
         raise RepairError(f"{run_dir}: cannot read trajectory.csv: {exc}") from None
     if len(traj.tick) == 0:
         raise RepairError(f"{run_dir}: trajectory.csv holds no complete tick")
-    try:
-        old = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        old = {}
     n = scenario.n
     triggered = np.zeros((len(traj.tick), n), dtype=bool)
     row_of = {int(t): r for r, t in enumerate(traj.tick)}
@@ -91,6 +101,11 @@ def repair(run_dir: Path) -> dict[str, Any]:
         metrics = writer.close(complete=False, reason=reason)
         shutil.copy(Path(tmp) / "run" / "trajectory.npz", run_dir / "trajectory.npz")
     metrics.pop("wall_time_s", None)
+    links = LinkStats.from_spill(n, run_dir / SPILL_DIR / "links")
+    if links is not None:
+        links.write(run_dir)
+        metrics.update({**links.totals(), "links": links.per_link(), "links_ticks": len(links.ticks)})
     merged = {**old, **metrics, "complete": False, "repaired": True}
     _write_json(run_dir / "metrics.json", merged)
+    shutil.rmtree(run_dir / SPILL_DIR, ignore_errors=True)  # used: nothing else reads it
     return merged

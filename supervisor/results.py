@@ -37,7 +37,7 @@ from licm_swarm.config import Scenario, scenario_to_dict
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import BatchContacts, batch_contacts
 from licm_swarm.supervisor.figures import TickFigures, tick_figures, transit
-from licm_swarm.supervisor.spill import Spill
+from licm_swarm.supervisor.spill import SPILL_DIR, Spill
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
 
@@ -279,8 +279,9 @@ class RunWriter:
         # the rows and events of those ticks, in the order the file had when every tick was written at once
         self._queued: list[tuple[int, str]] = []
         self._last_tick: int | None = None
-        # written ticks, for trajectory.npz and the metrics: on disk, so memory stays flat however long the run
-        self._spill = Spill()
+        # written ticks, for trajectory.npz and the metrics: on disk (in the run directory, removed by close),
+        # so memory stays flat however long the run
+        self._spill = Spill(self.dir / SPILL_DIR / "ticks")
         self._contacts: set[tuple[str, int, int]] = set()  # k-d tree branch: contacts at the last tick
         self._obstacle_contacts = np.zeros((n, m), dtype=bool)  # brute-force branch: the same as masks
         self._agent_contacts = np.zeros(n * (n - 1) // 2, dtype=bool)

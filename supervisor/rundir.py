@@ -77,8 +77,8 @@ def clear_run_dir(path: Path) -> list[str]:
     for entry in sorted(path.iterdir()):
         name = entry.name
         if entry.is_dir() and not entry.is_symlink():
-            # a run's logs, its own credentials (up --secure), a sweep's cells
-            if name == "logs" or (name == "secure" and (entry / "manifest.json").is_file()) or is_run_dir(entry):
+            # a run's logs, a killed supervisor's spill, its own credentials (up --secure), a sweep's cells
+            if name in ("logs", ".spill") or (name == "secure" and (entry / "manifest.json").is_file()) or is_run_dir(entry):
                 shutil.rmtree(entry)
                 gone.append(name + "/")
         elif name in RUN_FILES or name.endswith(".png") or name.endswith(".tmp"):

@@ -85,7 +85,7 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
 
     tmp = tempfile.TemporaryDirectory(prefix="licm-hotspots-")
     writer = RunWriter(Path(tmp.name) / "run", sc, mode="hotspots")
-    links = LinkStats(n)
+    links = LinkStats(n, Path(tmp.name) / "run" / ".spill" / "links")
     answered = delivered_total = 0
     agent_node.one_agent_command = timed_law  # type: ignore[assignment]
     try:

@@ -10,6 +10,7 @@ import os
 import select
 import shutil
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,10 @@ class Browser:
         exe = chromium()
         if exe is None:
             raise RuntimeError("no chromium")
+        # its profile (tens of MB once a page has run) and its own temp files (org.chromium.*): in a fresh
+        # directory that close removes
+        self.profile = Path(tempfile.mkdtemp(prefix="licm-chromium-"))
+        (self.profile / "tmp").mkdir()
         to_child_r, self._to_child = (_above(fd) for fd in os.pipe())
         self._from_child, from_child_w = (_above(fd) for fd in os.pipe())
 
@@ -51,10 +56,10 @@ class Browser:
             [exe, "--headless", "--no-sandbox", "--remote-debugging-pipe", "--no-first-run", "--no-default-browser-check",
              "--disable-extensions", "--disable-background-networking", "--disable-sync", "--disable-dev-shm-usage",
              "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", f"--window-size={width},{height}",
-             "--user-data-dir=" + str(Path(os.environ.get("TMPDIR", "/tmp")) / f"licm-chromium-{os.getpid()}-{id(self)}"),
+             f"--user-data-dir={self.profile / 'user-data'}",
              "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=fds, start_new_session=True,
-            close_fds=False,
+            close_fds=False, env={**os.environ, "TMPDIR": str(self.profile / "tmp")},
         )
         os.close(to_child_r)
         os.close(from_child_w)
@@ -106,6 +111,7 @@ class Browser:
             except OSError:
                 pass
         kill_process_group(self.proc)
+        shutil.rmtree(self.profile, ignore_errors=True)  # the browser's whole group is gone: nothing writes to it now
 
     def __enter__(self) -> Browser:
         return self

@@ -28,6 +28,7 @@ def test_a_killed_supervisor_leaves_a_run_that_repair_describes(start, run_cli, 
     before = json.loads((out / "metrics.json").read_text())
     assert before["ticks"] == 0 and not before["complete"]
     last = csv_ticks(out)
+    assert (out / ".spill" / "ticks" / "layout.json").is_file()  # what it spilled stays in the run directory, for repair
 
     code, stdout, stderr = run_cli(["repair", str(out)])
     assert code == 0, stderr
@@ -36,7 +37,7 @@ def test_a_killed_supervisor_leaves_a_run_that_repair_describes(start, run_cli, 
     assert m["reason"].startswith("supervisor lost")
     assert m["transit_formation_error_max"] is not None and m["formation_error_max"] is not None
     assert m["collisions"] == 0 and m["final_target_distance"] > 0.5  # it was stopped on its way
-    assert (out / "trajectory.npz").exists()
+    assert (out / "trajectory.npz").exists() and not (out / ".spill").exists()  # used, then removed
 
     # plot redraws it (and would have repaired it first); a finished directory is left alone
     code, stdout, stderr = run_cli(["plot", str(out)])

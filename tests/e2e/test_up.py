@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
 
-from tests.e2e.conftest import pid_alive, read_json, trajectory, wait_for
+from tests.e2e.conftest import kill_process_group, pid_alive, read_json, trajectory, wait_for
 
 PAPER = ["triangle", "square", "hexagon"]
 
@@ -135,3 +138,24 @@ def test_a_large_run_takes_the_router_by_default(run_cli, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["topology"] == "router" and m["topology_asked"] == "auto"
     assert m["complete"] and m["ticks"] == 20 and m["reason"] == "k_max" and m["incidental_loss"] == 0
+
+
+def test_up_with_its_figures_leaves_nothing_in_the_temp_dir(tmp_path):
+    """The supervisor's spills live in the run directory and go with the run: the temp dir is as it was.
+    Through the ``licm-swarm`` command's own entry point, whose exit skips the final collection."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    (tmp / "someone-elses").write_text("x")
+    before = sorted(p.name for p in tmp.iterdir())
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "licm_swarm", "up", "--shape", "triangle", "--out", str(out), "--quiet"],
+                            cwd=tmp_path, env={**os.environ, "TMPDIR": str(tmp)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        kill_process_group(proc)
+    assert proc.returncode == 0, stderr
+    assert (out / "paths.png").exists() and (out / "links.npz").exists()
+    assert sorted(p.name for p in tmp.iterdir()) == before
+    assert not (out / ".spill").exists()

@@ -105,3 +105,21 @@ def test_web_viewer_page_shows_the_recording(tmp_path):
                 os.kill(pid, signal.SIGKILL)
     assert code == 0, viewer.stderr.read() if viewer.stderr else code
     assert not any(pid_alive(pid) for pid in children), "the Rerun viewer outlived the command"
+
+
+def test_the_browser_leaves_no_profile_behind(monkeypatch):
+    """Chromium's user-data directory (tens of MB once a page ran) and its own temp files go with the browser."""
+    import tempfile
+
+    # a short temp dir of the test's own (pytest's tmp_path is too long for the unix sockets chromium makes there)
+    tmp = Path(tempfile.mkdtemp(prefix="lb-"))
+    try:
+        monkeypatch.setenv("TMPDIR", str(tmp))
+        monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+        with Browser(width=200, height=200) as browser:
+            browser.open("about:blank")
+            assert browser.evaluate("1 + 1") == 2
+            assert any(tmp.iterdir())  # the profile is where the temp files go, while the browser runs
+        assert list(tmp.iterdir()) == []
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -393,7 +393,7 @@ def test_telemetry_path_records_what_the_per_tick_path_recorded(tmp_path: Path, 
     payloads = [telemetry_payload(r, rng, late=[1] if r.tick % 17 == 0 else []) for r in recs]
     monkeypatch.setattr(LinkStats, "FOLD_TICKS", 37)
     ref_w, new_w = ReferenceWriter(tmp_path / "ref", sc, "t"), RunWriter(tmp_path / "new", sc, "t")
-    ref_l, new_l = ReferenceLinks(n), LinkStats(n)
+    ref_l, new_l = ReferenceLinks(n), LinkStats(n, tmp_path / "links-spill")
     for i, p in enumerate(payloads):
         want = reference_decode(p, n)
         tel = decode_telemetry(p, n)
@@ -419,7 +419,16 @@ def test_telemetry_path_records_what_the_per_tick_path_recorded(tmp_path: Path, 
     assert_same_run(tmp_path / "ref", tmp_path / "new")
     in_flight = np.random.default_rng(1).integers(0, 2, (n, n))
     assert new_l.totals(in_flight) == ref_l.totals(in_flight)
+    # what a supervisor killed now would leave in its run directory: repair reads the same grids back
+    left = LinkStats.from_spill(n, tmp_path / "links-spill")
+    assert left is not None and left.ticks == new_l.ticks
+    for key in ("sent", "dropped", "delivered", "late"):
+        assert np.array_equal(getattr(left, key), getattr(new_l, key)), key
+    assert all(np.array_equal(a, b) for a, b in zip(left.log().values(), new_l.log().values()))
+    assert all(np.array_equal(a, b) for a, b in zip(left.tick_counts().values(), new_l.tick_counts().values()))
     new_l.write(tmp_path / "new", in_flight)
+    new_l.close()
+    assert not (tmp_path / "links-spill").exists()
     with np.load(tmp_path / "new" / "links.npz") as got:
         want = ref_l.npz()
         assert sorted(got.files) == sorted(want)
