@@ -6,7 +6,8 @@ Layout of a run directory (documented in README.md, "Results"):
 - ``trajectory.csv``  one row per agent per tick, streamed: ``tick, agent, x, y, ux, uy, heading,
   alive, srm_active, leader`` (agent ids 1-based; ``u`` is the command applied from tick k to k+1)
 - ``events.jsonl``    one JSON object per line, streamed: ``{"tick", "wall", "kind", ...}``
-  (``wall``: seconds since the writer opened, taken when the tick or event reached the writer)
+  (``wall``: seconds since the writer opened, taken when the tick or event reached the writer),
+  in tick order (see :meth:`RunWriter.event`; docs/results.md)
 - ``trajectory.npz``  the same trajectory as arrays, written when the run ends (also on Ctrl-C)
 - ``metrics.json``    written at the start with ``complete: false`` and rewritten at the end
 
@@ -278,6 +279,8 @@ class RunWriter:
         # events logged while ticks are pending: (pending ticks before it, JSON line); written after
         # the rows and events of those ticks, in the order the file had when every tick was written at once
         self._queued: list[tuple[int, str]] = []
+        # events of ticks not recorded yet: (tick, JSON line), queued when their tick is recorded
+        self._ahead: list[tuple[int, str]] = []
         self._last_tick: int | None = None
         # written ticks, for trajectory.npz and the metrics: on disk (in the run directory, removed by close),
         # so memory stays flat however long the run
@@ -304,8 +307,12 @@ class RunWriter:
         return json.dumps(record, default=_json_default) + "\n"
 
     def event(self, kind: str, tick: int, **fields: Any) -> None:
+        """Log an event of ``tick``; one of a tick not recorded yet (the world's report of tick k + 1 comes
+        before its telemetry of tick k) waits for that tick, so that events.jsonl stays in tick order."""
         line = self._event_line(kind, tick, time.time(), fields)
-        if self._pending:
+        if self._last_tick is not None and tick > self._last_tick:
+            self._ahead.append((int(tick), line))
+        elif self._pending:
             self._queued.append((len(self._pending), line))
         else:
             self._events.write(line)
@@ -322,6 +329,11 @@ class RunWriter:
             self.flush()
         self._pending.append((rec.tick, rec.leader, time.time(), raw if raw is not None else tick_bytes(rec, self.form.n)))
         self._last_tick = rec.tick
+        if self._ahead:  # the events that waited for this tick: after its row, in the order they were logged
+            due = [line for tick, line in self._ahead if tick <= rec.tick]
+            if due:
+                self._ahead = [(tick, line) for tick, line in self._ahead if tick > rec.tick]
+                self._queued += [(len(self._pending), line) for line in due]
 
     def flush(self) -> None:
         """Write the pending ticks and events and flush both files (cheap when nothing is pending)."""
@@ -490,6 +502,10 @@ class RunWriter:
             raise RuntimeError("run writer already closed")
         self.closed = True
         self.flush()  # the pending batch first: the end event comes after its ticks' events
+        # reports of ticks that were never recorded (the run stopped between the world's report and its
+        # telemetry): in tick order, before the end
+        self._events.write("".join(line for _, line in sorted(self._ahead, key=lambda e: e[0])))
+        self._ahead = []
         self.event("end", self._last_tick if self._last_tick is not None else 0, reason=reason, complete=complete)
         self.flush()
         self._csv_file.close()

@@ -64,3 +64,27 @@ def test_a_spill_left_behind_reads_back_whole_rows(tmp_path: Path) -> None:
     spill.close()
     assert not (tmp_path / SPILL_DIR).exists()
     assert Spill.reopen(tmp_path / "nothing") is None
+
+
+def test_events_are_written_in_tick_order(tmp_path: Path) -> None:
+    """The world's report of tick k + 1 (agent_down) reaches the supervisor before its telemetry of tick k
+    (whose late agents are logged when it is recorded): the file is still in tick order."""
+    scenario = resolve("triangle")
+    writer = RunWriter(tmp_path / "run", scenario, "t")
+    q = np.array([[-5.0, -5.0], [-6.0, -5.0], [-7.0, -5.0]])  # clear of each other and of every obstacle
+
+    def record(tick: int) -> None:
+        writer.record(TickRecord(tick, q, q, np.zeros(3), np.ones(3, bool), np.zeros(3, bool), np.zeros(3, bool), 2))
+
+    for tick in range(3):
+        record(tick)
+    writer.event("agent_down", 4, agent=1)  # ahead of the recorded ticks
+    record(3)
+    writer.event("late", 3, agent=2)
+    writer.flush()  # a batch boundary between the report and its tick
+    writer.event("fault_start", 9, fault=0)  # a report of a tick the run never records
+    record(4)
+    writer.event("late", 4, agent=3)
+    writer.close(False, "interrupted")
+    events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert [(e["tick"], e["kind"]) for e in events] == [(3, "late"), (4, "agent_down"), (4, "late"), (9, "fault_start"), (4, "end")]
