@@ -231,6 +231,9 @@ def _scenario_with_faults(
     if not failover:
         overrides.append("agents.failover=false")
     scenario = load_scenario(shape, config, agents, overrides)
+    if rate is not None and scenario.clock.mode != "realtime":
+        fail(f"--rate {rate:g}: the lockstep clock has no rate (each tick waits for every agent); "
+             "add --clock realtime for a fixed tick rate")
     _check_faults_possible(scenario)
     try:
         extra = cli_faults(delay, jitter, loss, burst, kill or [], freeze or [], partition or [], restart_after,
@@ -270,7 +273,8 @@ def up(
     plots: PlotOpt = True,
     clock: Annotated[Optional[str], typer.Option(
         "--clock", help="lockstep (reproducible barrier) or realtime (fixed rate).")] = None,
-    rate: Annotated[Optional[float], typer.Option("--rate", help="Realtime tick rate in Hz.")] = None,
+    rate: Annotated[Optional[float], typer.Option(
+        "--rate", help="Tick rate in Hz of the realtime clock (with --clock realtime; refused with lockstep).")] = None,
     delay: Annotated[Optional[str], typer.Option("--delay", help="Delay every link by D ticks: D, D@START or D@START:END.")] = None,
     jitter: Annotated[int, typer.Option("--jitter", help="Extra uniform delay 0..J ticks (with --delay).")] = 0,
     loss: Annotated[Optional[str], typer.Option("--loss", help="Bernoulli loss on every link: P, P@START or P@START:END.")] = None,

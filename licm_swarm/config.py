@@ -56,6 +56,28 @@ class AgentsConfig(_Section):
         description="When the leader dies, the live agent with the highest id takes its role (beyond the paper).",
     )
 
+    @field_validator("initial", mode="before")
+    @classmethod
+    def _poses_have_theta(cls, value: Any) -> Any:
+        """A pose of two numbers is a pose without its heading: said so, not "initial.0.2: Field required"."""
+        if isinstance(value, list):
+            for i, pose in enumerate(value):
+                if isinstance(pose, (list, tuple)) and len(pose) != 3:
+                    raise ValueError(f"agent {i + 1}'s pose {list(pose)} has {len(pose)} numbers: each pose needs x, y, θ "
+                                     "(3 numbers, θ in rad)")
+        return value
+
+    @field_validator("offsets", mode="before")
+    @classmethod
+    def _offsets_are_two_rows(cls, value: Any) -> Any:
+        """Offsets given as one [x, y] pair per agent (N x 2): the shape given and the one expected."""
+        if isinstance(value, (list, tuple)) and value and all(isinstance(r, (list, tuple)) for r in value) and len(value) != 2:
+            widths = sorted({len(r) for r in value})
+            given = f"{len(value)} x {widths[0]}" if len(widths) == 1 else f"{len(value)} rows"
+            pairs = " (one [x, y] pair per agent: transpose it)" if widths == [2] else ""
+            raise ValueError(f"given as {given}{pairs}; offsets are 2 x N: [[x1, ..., xN], [y1, ..., yN]] (row x, row y)")
+        return value
+
     @model_validator(mode="after")
     def _check_shapes(self) -> AgentsConfig:
         n = len(self.initial)
@@ -342,15 +364,25 @@ class Scenario(_Section):
 
 
 def format_validation_error(err: ValidationError) -> str:
-    """The first problem of a validation error as ``field.path: message``."""
-    first = err.errors()[0]
+    """The first problem of a validation error as ``field.path: message``.
+
+    An unknown key comes first: a misspelt ``[enviroment]`` also makes ``environment`` missing, and
+    the key the user typed is the mistake (named with the known key it is closest to)."""
+    import difflib
+
+    errors = err.errors()
+    first = min(errors, key=lambda e: e["type"] != "extra_forbidden")  # the first unknown key, else the first error
     loc = ".".join(str(p) for p in first["loc"])
     msg = first["msg"]
     if msg.startswith("Value error, "):
         msg = msg[len("Value error, ") :]
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
-    more = f" (and {len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+        missing = [str(e["loc"][-1]) for e in errors if e["type"] == "missing" and tuple(e["loc"][:-1]) == tuple(first["loc"][:-1])]
+        close = difflib.get_close_matches(str(first["loc"][-1]), missing, n=1, cutoff=0.6)
+        if close:
+            msg += f" (did you mean {close[0]}?)"
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return f"{loc}: {msg}{more}" if loc else f"{msg}{more}"
 
 

@@ -40,8 +40,10 @@ def soak(ticks: int, agents: int, clock: str, rate: float, out: Path, interval: 
     """Run it; print the figures; fill ``report`` (growth per role in per cent, completeness, loss)."""
     group = Group()
     args = [sys.executable, "-m", "licm_swarm.cli", "up", "--shape", "polygon", "--agents", str(agents), "--clock", clock,
-            "--rate", str(rate), "--out", str(out), "--force", "--quiet", "--no-plots",
+            "--out", str(out), "--force", "--quiet", "--no-plots",
             "--set", f"stop.k_max={ticks}", "--set", "environment.target=[5000.0, 5000.0]"]
+    if clock == "realtime":  # up refuses a rate for the lockstep clock, which has none
+        args += ["--rate", str(rate)]
     if agents >= 24:
         args += ["--topology", "router"]
     samples: dict[str, list[tuple[float, int]]] = {}
