@@ -335,7 +335,7 @@ def up(
     if secure:  # the scenario's [zenoh] endpoints too
         _up_secure_checks(topology, list(outside["listen"]), list(outside["connect"]), wait_for, None, run_id)
     if secure_dir is not None:
-        _secure_dir_fits(secure_dir, run_id, scenario.n)
+        _secure_dir_fits(secure_dir, run_id, scenario.n, list(outside["listen"]))
     live = _live_view(scenario, view)
     try:
         code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force,
@@ -374,11 +374,21 @@ def _up_secure_checks(topology: str | None, listen: list[str] | None, connect: l
     return creds.run_id
 
 
-def _secure_dir_fits(secure_dir: Path, run_id: str | None, n: int) -> None:
+def _secure_dir_fits(secure_dir: Path, run_id: str | None, n: int, listen: list[str]) -> None:
+    """``up --secure-dir DIR``: made for this run, and its router certificate names the host every
+    process reaches the hub at (and the --listen hosts): checked before anything starts."""
     from licm_swarm import secure
+    from licm_swarm.supervisor.launch import UpOptions
 
     try:
-        secure.check_run(secure.resolve(secure_dir, secure.ROUTER), run_id or "", n)
+        creds = secure.resolve(secure_dir, secure.ROUTER)
+        secure.check_run(creds, run_id or "", n)
+        hosts = {UpOptions.host: "where every process of the run reaches up's router"}
+        for endpoint in listen:
+            host = secure.endpoint_host(endpoint)
+            if host is not None:
+                hosts.setdefault(host, f"where --listen {endpoint} is reached")
+        secure.check_hosts(creds, hosts, f"--secure-dir {secure_dir}")
     except secure.SecureError as exc:
         fail(str(exc))
 
@@ -778,8 +788,10 @@ def secure_init(
     set_: SetOpt = None,
     run_id: Annotated[str, typer.Option("--run-id", help="The run id the access rules are made for.", envvar="LICM_RUN_ID")] = "default",
     host: Annotated[Optional[list[str]], typer.Option(
-        "--host", help="A name or address the router is reached at (repeatable; its certificate's subjectAltName). "
-                       "Default: localhost, 127.0.0.1, router, world (compose's service names).")] = None,
+        "--host", help="A name or address the router is reached at (repeatable; its certificate's subjectAltName), "
+                       "beside localhost and 127.0.0.1. Default: localhost, 127.0.0.1, router, world (compose's service names).")] = None,
+    loopback: Annotated[bool, typer.Option(
+        "--loopback/--no-loopback", help="Keep localhost and 127.0.0.1 beside the --host names (this machine can run it).")] = True,
     days: Annotated[int, typer.Option("--days", min=1, max=3650, help="Validity of the certificates.")] = 30,
 ) -> None:
     """Generate a secure run's CA, certificates, passwords and the router's access rules (from the scenario) into DIRECTORY."""
@@ -787,14 +799,19 @@ def secure_init(
 
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
+    asked = tuple(host) if host else secure.DEFAULT_HOSTS
+    hosts = tuple(dict.fromkeys((*secure.LOOPBACK_HOSTS, *asked) if loopback else
+                                (h for h in asked if h not in secure.LOOPBACK_HOSTS)))
+    if not hosts:
+        fail("secure init --no-loopback: give the router's --host names (there is no other)")
     try:
-        written = secure.init(directory, run_id, scenario.n, tuple(host) if host else secure.DEFAULT_HOSTS, days)
+        written = secure.init(directory, run_id, scenario.n, hosts, days)
     except secure.SecureError as exc:
         fail(str(exc))
     except OSError as exc:
         fail(f"{directory}: {exc.strerror or exc}")
     # names only: nothing secret is ever printed
-    typer.echo(f"{directory}: CA, router certificate ({', '.join(host or secure.DEFAULT_HOSTS)}), credentials of "
+    typer.echo(f"{directory}: CA, router certificate ({', '.join(hosts)}), credentials of "
                f"world, supervisor and agents 1..{scenario.n}, access rules for run {run_id!r} ({len(written)} files; "
                f"private keys and passwords mode 0600)")
 

@@ -38,6 +38,8 @@ MANIFEST = "manifest.json"
 ROLE_FILE = "role.json"
 ROUTER = "router"
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", ROUTER, "world")  # compose's router / world service names
+# kept beside the --host names (unless --no-loopback): the machine that made the credentials can still run them (up --secure-dir)
+LOOPBACK_HOSTS = ("localhost", "127.0.0.1")
 DEFAULT_DAYS = 30
 
 
@@ -153,7 +155,40 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
     manifest = {"run_id": run_id, "agents": n, "hosts": hosts, "roles": [ROUTER, *roles],
                 "not_after": end.isoformat(timespec="seconds")}
     put(MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
+    # private keys: never committed, wherever the directory was made (the README's example makes it in the repository)
+    put(".gitignore", b"# licm-swarm secure init: private keys and passwords, never to be committed\n*\n")
     return written
+
+
+def certificate_hosts(creds: Credentials) -> list[str]:
+    """The names and addresses the router's certificate is valid for (its subjectAltName)."""
+    from cryptography import x509
+
+    try:
+        cert = x509.load_pem_x509_certificate(creds.file("cert.pem").read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except (OSError, ValueError, x509.ExtensionNotFound) as exc:
+        raise SecureError(f"--secure {creds.directory}: cannot read the router's certificate: {exc}") from None
+    return [*san.get_values_for_type(x509.DNSName), *(str(a) for a in san.get_values_for_type(x509.IPAddress))]
+
+
+def endpoint_host(endpoint: str) -> str | None:
+    """The host of a ``tls/HOST:PORT`` endpoint (None for another protocol or a wildcard address, which names no host)."""
+    proto, _, address = endpoint.partition("/")
+    host = address.split("?")[0].rpartition(":")[0].strip("[]")
+    return host if proto == "tls" and host and host not in ("0.0.0.0", "::") else None
+
+
+def check_hosts(creds: Credentials, hosts: dict[str, str], label: str) -> None:
+    """Every host the router is reached at (``hosts``: host -> what reaches it there) is a name of its
+    certificate: else every client aborts with "IP address mismatch" once every process has started."""
+    names = certificate_hosts(creds)
+    for host, where in hosts.items():
+        same = host in names or (_is_ip(host) and any(_is_ip(h) and ipaddress.ip_address(h) == ipaddress.ip_address(host) for h in names))
+        if not same:
+            raise SecureError(f"{label}: the router's certificate names {', '.join(names)}, not {host} ({where}); make the "
+                              f"credentials with: licm-swarm secure init DIR --host ... (localhost and 127.0.0.1 are kept "
+                              f"unless --no-loopback)")
 
 
 def _role_json(role: str, run_id: str, n: int) -> bytes:

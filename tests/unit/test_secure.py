@@ -40,7 +40,8 @@ def test_init_writes_a_ca_signed_certificate_and_a_password_per_role(made):
     roles = ["router", "world", "supervisor", "agent-1", "agent-2", "agent-3", "agent-4"]
     assert sorted(p.name for p in d.iterdir() if p.is_dir()) == sorted(roles)
     manifest = json.loads((d / "manifest.json").read_text())
-    assert manifest["run_id"] == "exp1" and manifest["agents"] == 4 and manifest["hosts"] == ["world", "10.1.2.3"]
+    # the --host names beside loopback, kept so that this machine can run them too
+    assert manifest["run_id"] == "exp1" and manifest["agents"] == 4 and manifest["hosts"] == ["localhost", "127.0.0.1", "world", "10.1.2.3"]
     ca = cert(d / "router" / "ca.pem")
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
     for role in roles:
@@ -52,8 +53,8 @@ def test_init_writes_a_ca_signed_certificate_and_a_password_per_role(made):
         assert ExtendedKeyUsageOID.CLIENT_AUTH in eku
         assert json.loads((d / role / "role.json").read_text())["role"] == role
     san = cert(d / "router" / "cert.pem").extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    assert san.get_values_for_type(x509.DNSName) == ["world"]
-    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["10.1.2.3"]
+    assert san.get_values_for_type(x509.DNSName) == ["localhost", "world"]
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1", "10.1.2.3"]
     # a password per role, distinct, and the router's dictionary holds exactly those
     pw = {r: (d / r / "password").read_text() for r in roles if r != "router"}
     assert len(set(pw.values())) == len(pw) and all(len(p) >= 24 for p in pw.values())
@@ -141,3 +142,38 @@ def test_init_refuses_a_used_directory_and_bad_hosts(made, tmp_path):
         secure.init(tmp_path / "x", "exp1", 4, hosts=["bad host"])
     res = subprocess.run([*CLI, "secure", "init", str(d), "--shape", "square"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and res.stderr.count("\n") == 1 and "not an empty directory" in res.stderr
+
+
+def test_host_keeps_loopback_unless_told_otherwise_and_up_checks_the_names_before_it_starts(tmp_path: Path) -> None:
+    """The README's ``secure init DIR --host 10.0.0.1`` still runs here; a directory without loopback is
+    refused by ``up --secure-dir`` in one line, before any process or run directory exists."""
+    lan = tmp_path / "lan"
+    res = subprocess.run([*CLI, "secure", "init", str(lan), "--shape", "triangle", "--host", "10.0.0.1", "--no-loopback"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert secure.certificate_hosts(secure.resolve(lan, secure.ROUTER)) == ["10.0.0.1"]
+    out = tmp_path / "run"
+    res = subprocess.run([*CLI, "up", "--shape", "triangle", "--secure-dir", str(lan), "--out", str(out)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert "names 10.0.0.1, not 127.0.0.1" in res.stderr and not out.exists()
+    both = tmp_path / "both"
+    subprocess.run([*CLI, "secure", "init", str(both), "--shape", "triangle", "--host", "10.0.0.1"], check=True, capture_output=True,
+                   timeout=60)
+    creds = secure.resolve(both, secure.ROUTER)
+    assert secure.certificate_hosts(creds) == ["localhost", "127.0.0.1", "10.0.0.1"]
+    secure.check_hosts(creds, {"127.0.0.1": "up", "10.0.0.1": "--listen"}, "x")  # what up checks, passes
+    with pytest.raises(secure.SecureError, match="not 10.9.9.9"):
+        secure.check_hosts(creds, {"10.9.9.9": "--listen"}, "x")
+
+
+def test_the_credentials_directory_is_ignored_by_git(tmp_path: Path) -> None:
+    """Made inside a repository (the README's example), its private keys never show up as files to commit."""
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True, timeout=30)
+    res = subprocess.run([*CLI, "secure", "init", str(tmp_path / "creds"), "--shape", "triangle"], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    status = subprocess.run(["git", "-C", str(tmp_path), "status", "--porcelain", "--untracked-files=all"], capture_output=True,
+                            text=True, check=True, timeout=30)
+    assert status.stdout == ""
+    assert (tmp_path / "creds" / "agent-1" / "key.pem").is_file()
