@@ -114,13 +114,38 @@ def _check_faults_possible(scenario: Scenario, count: int | None = None) -> None
             fail(f"faults[{i}] ({describe(f)}): {problem}")
 
 
+def _check_placement(scenario: Scenario) -> None:
+    """Where the agents start and the leader goes (licm_swarm/feasibility.py): a target that can never
+    be reached is one line and exit 2; what works against the run is warned about on stderr."""
+    from licm_swarm import feasibility
+
+    problem = feasibility.unreachable_target(scenario)
+    if problem:
+        fail(problem)
+    for line in feasibility.placement_warnings(scenario):
+        typer.echo(line, err=True)
+
+
 @app.command()
 def validate(
-    file: Annotated[Path, typer.Argument(help="Scenario TOML file to check.")],
+    file: Annotated[Optional[Path], typer.Argument(help="Scenario TOML file to check (or --shape / --config).")] = None,
+    shape: ShapeOpt = None,
+    agents: AgentsOpt = None,
+    config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Print the resolved scenario (JSON), or the one-line error."""
-    scenario = load_scenario(None, file, None, set_)
+    """Print the resolved scenario (JSON) and, on stderr, what would work against its run; or the one-line error."""
+    from licm_swarm import feasibility
+
+    if file is not None and config is not None:
+        fail(f"validate {file} --config {config}: give the scenario file once (FILE or --config)")
+    config = file if file is not None else config
+    if config is None and shape is None:
+        fail("validate: give a scenario FILE, --config FILE or --shape NAME (e.g. licm-swarm validate --shape hexagon)")
+    scenario = load_scenario(shape, config, agents, set_)
+    _check_placement(scenario)
+    for line in feasibility.warnings(scenario):
+        typer.echo(line, err=True)
     typer.echo(json.dumps(scenario_to_dict(scenario), indent=2))
 
 
@@ -148,6 +173,7 @@ def sim(
         source = f"--config {config}" if config is not None else "the scenario"
         fail(f"sim: the in-process engine has an ideal channel and no processes, it cannot model {', '.join(unmodelled)}; "
              f"run it with: licm-swarm up {source}")
+    _check_placement(scenario)
     live = _live_view(scenario, view)
     _replace_out(out, force)
     try:
@@ -329,6 +355,7 @@ def up(
                                      restart_after, failover)
     from licm_swarm import feasibility
 
+    _check_placement(scenario)
     for line in feasibility.warnings(scenario):
         typer.echo(line, err=True)
     outside = _up_network(scenario, listen, connect, wait_for, wait_for_timeout)

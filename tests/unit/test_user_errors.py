@@ -37,3 +37,22 @@ def test_a_rate_without_the_realtime_clock_is_refused(tmp_path: Path) -> None:
     proc = run_cli("up", "--rate", "50", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert_one_line_error(proc, "--rate 50", "lockstep", "--clock realtime")
     assert not (tmp_path / "run").exists()  # refused before anything started
+
+
+def test_validate_takes_shape_agents_and_set_and_warns_about_the_placement(tmp_path: Path) -> None:
+    import json
+
+    proc = run_cli("validate", "--shape", "polygon", "--agents", "5", "--set", "environment.target=[0.22, 1.5]", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    scenario = json.loads(proc.stdout)
+    assert len(scenario["agents"]["initial"]) == 5 and scenario["environment"]["target"] == [0.22, 1.5]
+    assert "environment.target (0.22, 1.5) is 0.22 from obstacle" in proc.stderr and proc.stderr.startswith("warning: ")
+
+
+def test_validate_and_the_runs_refuse_a_target_inside_an_obstacle(tmp_path: Path) -> None:
+    for command in ("validate", "sim", "up"):
+        proc = run_cli(command, "--shape", "triangle", "--set", "environment.target=[0.05, 1.5]", "--out", str(tmp_path / "run"),
+                       cwd=tmp_path) if command != "validate" else run_cli(command, "--shape", "triangle", "--set",
+                                                                             "environment.target=[0.05, 1.5]", cwd=tmp_path)
+        assert_one_line_error(proc, "environment.target (0.05, 1.5)", "inside its body", "never reach")
+    assert not (tmp_path / "run").exists()
