@@ -134,7 +134,9 @@ def validate(
     config: ConfigOpt = None,
     set_: SetOpt = None,
 ) -> None:
-    """Print the resolved scenario (JSON) and, on stderr, what would work against its run; or the one-line error."""
+    """Print the resolved scenario (JSON) and, on stderr, what would work against its run; or the one-line error.
+
+    Every key, its type, default and range: docs/scenario.md."""
     from licm_swarm import feasibility
 
     if file is not None and config is not None:
