@@ -2,8 +2,10 @@
 
 Drawn from the tables alone (``sweep.json``, ``sweep_cells.csv``), so ``licm-swarm plot SWEEP_DIR``
 redraws them without touching the runs.  A cell where not every run arrived is never coloured as
-good: in a heatmap it is grey and hatched with its value and "k/n arrived" written in it; in a line
-plot its point is a red cross, labelled "not every run arrived".
+good: in a heatmap it is grey and hatched with its value (an em dash where no run has one) and "k/n
+arrived" written in it, named in the legend, and a panel with no coloured cell has no colour bar; in
+a line plot its point is a red cross, labelled "not every run arrived", and a point without a value
+(the arrival tick where no run arrived) a red triangle on the top edge, never a point at 0.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ PANELS = [
     ("srm_triggers", "SRM triggers", True),
 ]
 NOT_ARRIVED = "not every run arrived"
+NO_VALUE = "no run arrived, no value"
 
 
 def _figure(w: float, h: float):
@@ -101,7 +104,7 @@ def heatmaps(cells: list[dict], axes: list[dict], path: Path, title: str) -> Pat
         for (i, j), v in np.ndenumerate(grid):
             if not ok[i, j]:
                 ax.add_patch(_hatch(j, i))
-            text = "-" if np.isnan(v) else f"{v:.3g}"
+            text = "\u2014" if np.isnan(v) else f"{v:.3g}"  # an em dash: no run has a value (none arrived, or none ran)
             if not ok[i, j] and np.isfinite(frac[i, j]):
                 n_runs = index.get((fmt_value(ya["values"][i]), fmt_value(xa["values"][j])), {}).get("runs") or 0
                 text += f"\n{round(float(frac[i, j]) * n_runs)}/{n_runs} arrived"
@@ -111,11 +114,21 @@ def heatmaps(cells: list[dict], axes: list[dict], path: Path, title: str) -> Pat
         ax.set_yticks(range(len(ya["values"])), [fmt_value(v) for v in ya["values"]])
         ax.set_xlabel(xa["key"])
         ax.set_ylabel(ya["key"])
-        ax.set_title(f"{name} (mean)", fontsize=10)
-        fig.colorbar(im, ax=ax, shrink=0.85)
+        if finite.size:
+            ax.set_title(f"{name} (mean)", fontsize=10)
+            bar = fig.colorbar(im, ax=ax, shrink=0.85)
+            if finite.max() == finite.min():  # one value: its tick only, not the made-up span around it
+                bar.set_ticks([float(finite.min())])
+        else:  # a colour bar would span a made-up 0..1: there is no coloured cell to read it by
+            ax.set_title(f"{name} (mean)\nno cell where every run arrived: nothing coloured", fontsize=10)
     for ax in axs[len(panels):]:
         ax.set_visible(False)
-    fig.suptitle(f"{title}\nhatched grey: {NOT_ARRIVED} (value and k/n arrived written in it, never coloured)", fontsize=10)
+    from matplotlib.patches import Patch
+
+    fig.legend([Patch(facecolor="0.85", edgecolor="0.35", hatch="///")],
+               [f"{NOT_ARRIVED}: never coloured; the mean of the runs that have a value, or \u2014 (none has), and k/n arrived"],
+               loc="outside lower center", fontsize=9)
+    fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=100)
     return path
 
@@ -138,7 +151,7 @@ def lines(cells: list[dict], axes: list[dict], path: Path, title: str) -> Path:
     fig = _figure(5.0 * cols, 3.8 * rows_n)
     axs = np.atleast_1d(fig.subplots(rows_n, cols)).ravel()
     combos = list(itertools.product(*(a["values"] for a in rest))) or [()]
-    marked = False
+    marked = blank_marked = False
     for ax, (key, name, _) in zip(axs, panels):
         for ci, combo in enumerate(combos):
             color = f"C{ci % 10}"
@@ -166,10 +179,16 @@ def lines(cells: list[dict], axes: list[dict], path: Path, title: str) -> Path:
             if band.any():
                 ax.fill_between(np.asarray(xpos)[band], lo[band], hi[band], color=color, alpha=0.2, lw=0)
             ax.plot(np.asarray(xpos)[ok], ys[ok], "o", color=color, ms=5)
-            if (~ok).any():
-                ax.plot(np.asarray(xpos)[~ok], np.where(np.isfinite(ys[~ok]), ys[~ok], 0.0), "x", color="red", ms=9, mew=2,
+            valued = ~ok & np.isfinite(ys)
+            if valued.any():
+                ax.plot(np.asarray(xpos)[valued], ys[valued], "x", color="red", ms=9, mew=2,
                         label=NOT_ARRIVED if not marked else None)
                 marked = True
+            blank = ~ok & ~np.isfinite(ys)
+            if blank.any():  # no value to draw (e.g. no arrival tick where no run arrived): a mark on the top edge, not at 0
+                ax.plot(np.asarray(xpos)[blank], np.full(int(blank.sum()), 0.97), "v", color="red", ms=9, mfc="none", mew=2,
+                        transform=ax.get_xaxis_transform(), clip_on=False, label=NO_VALUE if not blank_marked else None)
+                blank_marked = True
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(xa["key"])
         if not numeric:
@@ -185,6 +204,7 @@ def lines(cells: list[dict], axes: list[dict], path: Path, title: str) -> Path:
                 labels.append(lab)
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)), fontsize=8)
-    fig.suptitle(title + "\nband: 95 % CI over the repeats; red x: " + NOT_ARRIVED, fontsize=10)
+    fig.suptitle(title + "\nband: 95 % CI over the repeats; red x: " + NOT_ARRIVED + "; red \u25bd on the top edge: " + NO_VALUE,
+                 fontsize=10)
     fig.savefig(path, dpi=100)
     return path

@@ -169,3 +169,52 @@ def test_compare_runs_and_sweep_cells(tmp_path):
 def test_scalar_metrics_keeps_scalars_and_world():
     got = scalar_metrics({"a": 1, "b": None, "c": [1], "d": {"x": 1}, "world": {"rtf": 1.0, "gc": {}}, "sent": 0, "injected_loss": 0})
     assert got == {"a": 1, "b": None, "world.rtf": 1.0, "sent": 0, "injected_loss": 0, "measured_loss_rate": None}
+
+
+def _study(tmp_path, broken):
+    """A 2 x 2 sweep of fake runs, 2 repeats per cell; ``broken(run)``: that run did not arrive."""
+    src = {"shape": "triangle", "config": None, "agents": None}
+    axes = [parse_grid_flag("gains.epsilon=0.2,0.4"), parse_grid_flag("srm.enabled=true,false")]
+    study = plan(src, [], axes, 2, "sim", _resolver())
+    for i, r in enumerate(study.runs):
+        _fake_run(tmp_path / r.name, arrived=not broken(r), err=0.01 * (1 + i))
+    (tmp_path / "sweep.json").write_text(json.dumps(study.to_json()))
+    write_tables(study, tmp_path)
+
+
+def _drawn(monkeypatch) -> list:
+    figures: list = []
+    make = studyplots._figure
+
+    def recorded(w: float, h: float):
+        figures.append(make(w, h))
+        return figures[-1]
+
+    monkeypatch.setattr(studyplots, "_figure", recorded)
+    return figures
+
+
+def test_a_cell_where_no_run_arrived_is_not_drawn_as_arrival_tick_0(tmp_path, monkeypatch):
+    _study(tmp_path, lambda r: r.cell.values == (0.4, False))
+    figures = _drawn(monkeypatch)
+    studyplots.sweep_figures(tmp_path)
+    heat, lines_ = figures
+    arrival = next(ax for ax in lines_.axes if ax.get_title() == "leader's arrival tick")
+    points = [(list(line.get_xdata()), list(line.get_ydata()), line.get_marker()) for line in arrival.get_lines()]
+    assert not [p for p in points if p[2] == "x" and 0.0 in p[1]]  # no cross at tick 0: that would look best
+    blank = [p for p in points if p[2] == "v"]  # the mark of "no value", on the top edge (axes fraction)
+    assert blank == [([0.4], [0.97], "v")]
+    assert any(studyplots.NO_VALUE in t.get_text() for t in lines_.legends[0].get_texts())
+    heat_arrival = next(ax for ax in heat.axes if ax.get_title().startswith("leader's arrival tick"))
+    assert "\u2014\n0/2 arrived" in [t.get_text() for t in heat_arrival.texts]
+    assert studyplots.NOT_ARRIVED in heat.legends[0].get_texts()[0].get_text()
+
+
+def test_a_study_where_nothing_arrives_has_no_colour_bar(tmp_path, monkeypatch):
+    _study(tmp_path, lambda r: True)
+    figures = _drawn(monkeypatch)
+    studyplots.sweep_figures(tmp_path)
+    heat = figures[0]
+    panels = [ax for ax in heat.axes if ax.get_visible() and ax.get_title()]
+    assert panels and all("nothing coloured" in ax.get_title() for ax in panels)
+    assert len(heat.axes) == 6  # the 2 x 3 panels, and no colour bar beside any of them
