@@ -5,10 +5,11 @@ CSV of a partial run) and ``events.jsonl`` and writes three PNGs next to them:
 
 - ``paths.png``   every agent's path, the obstacles (black x, the paper's style) with their action
   range ``rho_m``, start positions, the target, the formation outline at several instants, SRM
-  triggers, collisions, lost agents, and an inset zoom on the first obstacle the formation meets
-  (the paper's "local enlarged figure");
-- ``scenes.png``  the paper's four scenes: (a) start, (b) the leader meets the first obstacle,
-  (c) a follower meets an obstacle, (d) the last tick;
+  triggers, collisions, lost agents, and a zoom on the first obstacle the formation meets (the
+  paper's "local enlarged figure"), beside the paths under the legend, its area boxed on them;
+- ``scenes.png``  the paper's four scenes in time order: (a) start, (b) and (c) the leader meets the
+  first obstacle and a follower meets an obstacle, whichever comes first is (b), (d) the last tick;
+  the agents' labels placed where they overlap neither each other nor the dots and arrows;
 - ``errors.png``  formation error (max and rms), the leader's distance to the target and the
   clearances (nearest obstacle, nearest other agent) against the tick, with SRM triggers.
 
@@ -172,10 +173,11 @@ def choose_scenes(
     rho_m: float,
     arrived: bool = True,
 ) -> list[Scene]:
-    """The four scenes of the paper's figure, as rows of the trajectory.
+    """The four scenes of the paper's figure, as rows of the trajectory, in time order.
 
-    (a) the first row; (b) the first row where the leader (of that row) is within ``rho_m`` of an
-    obstacle; (c) the first row where a live follower is; (d) the last row. When (b) or (c) never
+    (a) the first row; (b) and (c) the first row where the leader (of that row) is within ``rho_m``
+    of an obstacle and the first row where a live follower is, the earlier of the two first; (d) the
+    last row. When (b) or (c) never
     happens, the scene falls back to the row of nearest approach (``happened`` False); without any
     obstacle at all, to the middle row. ``arrived`` only names scene (d).
     """
@@ -213,6 +215,9 @@ def choose_scenes(
         if not sc.happened and chosen.count(sc.index) > 1:
             who = "leader" if i == 1 else "follower"
             scenes[i] = Scene(f"{sc.title.split(' ')[0]} {who}: no obstacle met yet", third, False)
+    # the panels read in time order: a follower that meets an obstacle before the leader is (b)
+    middle = sorted(scenes[1:3], key=lambda sc: sc.index)
+    scenes[1:3] = [Scene(f"{tag} {sc.title.split(' ', 1)[1]}", sc.index, sc.happened) for tag, sc in zip(("(b)", "(c)"), middle)]
     return scenes
 
 
@@ -485,6 +490,47 @@ def _markers(ax: Axes, run: _Run, srm: list[tuple[int, int]], collisions: list[t
     return handles
 
 
+# where a label may go around its point: (dx, dy) in points from it, and its alignment; first the
+# upper left (the place it always had), then the others
+LABEL_SPOTS = [((-5, 6), "right", "bottom"), ((5, 6), "left", "bottom"), ((-5, -6), "right", "top"), ((5, -6), "left", "top"),
+               ((-8, 0), "right", "center"), ((8, 0), "left", "center"), ((0, 9), "center", "bottom"), ((0, -9), "center", "top")]
+
+
+def place_labels(points: np.ndarray, widths: np.ndarray, avoid: np.ndarray, height: float = 9.0,
+                 clearance: float = 3.5) -> list[int]:
+    """For each label of a point (``points`` (N, 2) in points, ``widths`` (N,) in points) the index of
+    its spot in :data:`LABEL_SPOTS`: greedily, the first spot whose box overlaps no label placed before
+    and covers no point of ``avoid`` (M, 2) (the dots, the arrows' tips) within ``clearance``, else the
+    spot that overlaps least (pure: no matplotlib)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    avoid = np.asarray(avoid, dtype=float).reshape(-1, 2)
+    boxes: list[tuple[float, float, float, float]] = []
+    chosen = []
+
+    def box(i: int, spot: int) -> tuple[float, float, float, float]:
+        (dx, dy), ha, va = LABEL_SPOTS[spot]
+        x, y, w = points[i, 0] + dx, points[i, 1] + dy, float(widths[i])
+        x0 = x - w if ha == "right" else x - w / 2 if ha == "center" else x
+        y0 = y - height if va == "top" else y - height / 2 if va == "center" else y
+        return x0, y0, x0 + w, y0 + height
+
+    def overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+        return max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+
+    for i in range(len(points)):
+        others = avoid[~np.all(np.abs(avoid - points[i]) < 1e-9, axis=1)]  # its own dot is beside it by design
+        costs = []
+        for spot in range(len(LABEL_SPOTS)):
+            b = box(i, spot)
+            covered = ((others[:, 0] > b[0] - clearance) & (others[:, 0] < b[2] + clearance)
+                       & (others[:, 1] > b[1] - clearance) & (others[:, 1] < b[3] + clearance))
+            costs.append(sum(overlap(b, other) for other in boxes) + 40.0 * float(covered.sum()))
+        best = int(np.argmin(costs))  # ties: the earlier spot
+        chosen.append(best)
+        boxes.append(box(i, best))
+    return chosen
+
+
 def _handover_rows(leader: np.ndarray) -> list[int]:
     return [int(r) for r in np.flatnonzero(np.diff(np.asarray(leader)) != 0) + 1]
 
@@ -549,40 +595,43 @@ def plot_paths(run: _Run, path: Path) -> Path:
     ax.set_title(f"{run.scenario.name}: paths of {n} agents ({run.status()})")
     # legend outside the axes, anchored to its right edge (which moves with the equal-aspect box);
     # the figure is saved with a tight bounding box so nothing is clipped
-    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8.5,
-              frameon=False, ncol=2 if len(handles) > 26 else 1)
+    legend = ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8.5,
+                       frameon=False, ncol=2 if len(handles) > 26 else 1)
     zoom = _zoom_region(run)
     if zoom is not None:
-        _inset(ax, run, colors, zoom, srm, collisions, deaths, xlim, ylim)
+        _inset(ax, legend, run, colors, zoom, srm, collisions, deaths)
     return _save(fig, path, tight=True)
 
 
-def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray], srm: list[tuple[int, int]],
-           collisions: list[tuple[int, dict[str, Any]]], deaths: dict[int, int], xlim: tuple[float, float],
-           ylim: tuple[float, float]) -> None:
+# the zoom's side, in inches, and the least that is still readable
+ZOOM_INCHES = 2.6
+ZOOM_MIN_INCHES = 1.8
+
+
+def _inset(ax: Axes, legend: Any, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray], srm: list[tuple[int, int]],
+           collisions: list[tuple[int, dict[str, Any]]], deaths: dict[int, int]) -> None:
+    """The zoom on the first obstacle met, beside the paths (under the legend, else right of it): inside
+    the axes it would hide part of the paths, and the paper's shapes leave no corner free."""
     row, centre = zoom
     half = 2.2 * run.rho_m
-    # paths, and the obstacles with their action circles (weighted: the inset must not hide any
-    # part of one) compete for the corners
-    ring = np.stack([np.cos(np.linspace(0, 2 * np.pi, 16, endpoint=False)), np.sin(np.linspace(0, 2 * np.pi, 16, endpoint=False))], axis=1)
-    obstacles = run.form.obstacles.reshape(-1, 2)
-    circles = (obstacles[:, None, :] + run.rho_m * ring[None, :, :]).reshape(-1, 2)
-    busy = np.vstack([run.traj.q[::3].reshape(-1, 2), np.repeat(obstacles, 25, axis=0), np.repeat(circles, 25, axis=0)])
-    size = 0.34
-    # the corner box the inset takes, with its tick labels and a margin
-    corner, crowded = emptiest_corner(busy, xlim, ylim, frac=0.075 + size + 0.03)
-    if crowded > 0.02:  # no free corner: an inset would hide part of the paths
-        return
-    # room for the inset's title above it (in axes fractions: a short axes needs more of its height)
-    fig = cast("Figure | None", ax.get_figure())
-    height_pt = ax.get_position().height * fig.get_size_inches()[1] * 72.0 if fig is not None else 300.0
-    title_room = 16.0 / max(height_pt, 1.0)
-    # leave room for the inset's own tick labels (left and below it) inside the main axes
-    x0 = 0.075 if "left" in corner else 0.985 - size
-    y0 = 0.07 if "lower" in corner else 0.985 - title_room - size
-    if y0 < 0.07:  # the axes is too short for an inset with its title inside it
-        return
-    axins = ax.inset_axes((x0, y0, size, size))
+    fig = cast("Figure", ax.get_figure())
+    ax.apply_aspect()  # the equal-aspect box as it is drawn: the legend and the zoom are placed by it
+    renderer = FigureCanvasAgg(fig).get_renderer()  # the legend's size, as savefig will lay it out
+    to_axes = ax.transAxes.inverted()
+    box = legend.get_window_extent(renderer)
+    (legend_x1, legend_y0) = to_axes.transform((box.x1, box.y0))
+    axes_box = ax.get_window_extent(renderer)
+    inch = fig.dpi
+    title_room, labels_room = 22.0 / axes_box.height, 18.0 / axes_box.width  # its title above, its y tick labels left
+    side_h = ZOOM_INCHES * inch / axes_box.height
+    room = legend_y0 - title_room - 0.02
+    if room * axes_box.height >= ZOOM_MIN_INCHES * inch:  # under the legend
+        side_h = min(side_h, room)
+        x0, y0 = 1.02 + labels_room, 0.0
+    else:  # a long legend: right of it, at the bottom
+        x0, y0 = legend_x1 + 0.03 + labels_room, 0.0
+    side_w = side_h * axes_box.height / axes_box.width
+    axins = ax.inset_axes((x0, y0, side_w, side_h))
     _draw_obstacles(axins, run, size=40)
     _paths(axins, run, colors, lw=1.1, labels=False)
     _draw_outline(axins, run, row, colors, alpha=0.9, dot=16)
@@ -592,9 +641,12 @@ def _inset(ax: Axes, run: _Run, colors: list[Any], zoom: tuple[int, np.ndarray],
     axins.set_aspect("equal")
     _draw_ranges(axins, run, 200)
     axins.tick_params(labelsize=6.5)
-    axins.set_title(f"first obstacle, formation at k={int(run.traj.tick[row])}", fontsize=7.5)
+    axins.set_title(f"zoom (dashed box): first obstacle met,\nformation at k={int(run.traj.tick[row])}", fontsize=7.5)
     axins.set_facecolor("white")
-    ax.indicate_inset_zoom(axins, edgecolor="0.35")
+    from matplotlib.patches import Rectangle
+
+    ax.add_patch(Rectangle((centre[0] - half, centre[1] - half), 2 * half, 2 * half, fill=False, edgecolor="0.35", lw=1.0, ls="--",
+                           zorder=7))
 
 
 def plot_scenes(run: _Run, path: Path) -> Path:
@@ -627,14 +679,11 @@ def plot_scenes(run: _Run, path: Path) -> Path:
         lost = np.flatnonzero(~traj.alive[k])
         if len(lost):
             ax.scatter(traj.q[k, lost, 0], traj.q[k, lost, 1], marker="X", s=110, c="white", edgecolors="black", linewidths=1.3, zorder=9)
-        if run.n <= 12:
-            for i in np.flatnonzero(traj.alive[k]).tolist():
-                name = "Leader" if i == traj.leader[k] else f"R{i + 1}"
-                ax.annotate(name, traj.q[k, i], xytext=(-5, 6), textcoords="offset points", fontsize=7.5, ha="right",
-                            color="0.15", zorder=9)
         centre = np.nanmean(live_q[k], axis=0) if traj.alive[k].any() else lead_path[k]
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
+        if run.n <= 12:
+            _label_agents(ax, run, k, half, centre)
         ax.set_aspect("equal")
         _draw_ranges(ax, run, 250)
         ax.grid(True, alpha=0.25)
@@ -657,6 +706,31 @@ def plot_scenes(run: _Run, path: Path) -> Path:
     fig.legend(handles=legend, loc="outside lower center", ncol=4, fontsize=8.5, frameon=False)
     fig.suptitle(f"{run.scenario.name}: four scenes ({run.status()})")
     return _save(fig, path)
+
+
+def _label_agents(ax: Axes, run: _Run, k: int, half: float, centre: np.ndarray) -> None:
+    """"Leader", "R1", ... beside the live agents of row ``k``, each where it overlaps no other label,
+    dot or arrow tip (see :func:`place_labels`)."""
+    traj = run.traj
+    live = np.flatnonzero(traj.alive[k])
+    if not len(live):
+        return
+    fig = cast("Figure", ax.get_figure())
+    ax_pt = min(ax.get_position().width * fig.get_size_inches()[0], ax.get_position().height * fig.get_size_inches()[1]) * 72.0
+    per_unit = ax_pt / (2 * half)  # points per data unit: the window is square, of side 2 * half
+
+    def pt(xy: np.ndarray) -> np.ndarray:
+        return (np.asarray(xy) - centre) * per_unit
+
+    names = ["Leader" if i == traj.leader[k] else f"R{i + 1}" for i in live.tolist()]
+    scale = 0.12 * half / float(run.scenario.limits.v_max)  # as _draw_commands draws them
+    tips = traj.q[k, live] + traj.u[k, live] * scale
+    middles = traj.q[k, live] + traj.u[k, live] * scale / 2
+    dots = pt(traj.q[k, live])
+    spots = place_labels(dots, np.array([4.6 * len(name) for name in names]), np.vstack([dots, pt(tips), pt(middles)]))
+    for i, name, spot in zip(live.tolist(), names, spots):
+        offset, ha, va = LABEL_SPOTS[spot]
+        ax.annotate(name, traj.q[k, i], xytext=offset, textcoords="offset points", fontsize=7.5, ha=ha, va=va, color="0.15", zorder=9)
 
 
 def _draw_desired(ax: Axes, run: _Run, k: int) -> None:

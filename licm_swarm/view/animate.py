@@ -2,7 +2,7 @@
 
 Each frame shows the obstacles with their ``rho_m`` circles, the target, every agent's path so
 far, the agents (leader red, dead grey, frozen cyan, SRM active ringed orange), the formation
-graph's edges, and the tick counter.  Long runs are subsampled to at most ``max_frames`` frames
+graph's edges, the tick counter, and a legend of those marks below the axes.  Long runs are subsampled to at most ``max_frames`` frames
 (:func:`frame_rows`); the last tick is always the last frame.
 """
 
@@ -19,6 +19,7 @@ import numpy as np
 from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
 from licm_swarm.view import frames
@@ -47,6 +48,32 @@ def _rgb(c: tuple[int, ...]) -> tuple[float, float, float, float]:
     return (c[0] / 255, c[1] / 255, c[2] / 255, (c[3] if len(c) > 3 else 255) / 255)
 
 
+def legend_handles(data: RunData) -> list[Line2D]:
+    """What a frame's marks mean: the agents' colours (dead and frozen only when the run has them), the
+    SRM ring, the graph, the paths, the obstacles with their action range, the target."""
+    ticks = data.ticks
+
+    def dot(color: tuple[int, ...], label: str, size: float = 6.5) -> Line2D:
+        return Line2D([], [], ls="", marker="o", ms=size, mfc=_rgb(color), mec="black", mew=0.5, label=label)
+
+    handles = [dot(frames.LEADER, "leader", 8.5), dot(frames.FOLLOWER, "follower")]
+    if (~ticks.alive).any():
+        handles.append(dot(frames.DEAD, "dead"))
+    if ticks.frozen.any():
+        handles.append(dot(frames.FROZEN, "frozen"))
+    handles += [
+        Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec=_rgb(frames.SRM), mew=1.5, label="SRM active"),
+        Line2D([], [], color=_rgb(frames.GRAPH_EDGE), lw=0.8, label="graph edge"),
+        Line2D([], [], color=_rgb(frames.FOLLOWER), lw=1.0, alpha=0.5, label="path"),
+    ]
+    if len(data.static.form.obstacles):
+        handles += [Line2D([], [], ls="", marker="x", color="black", ms=7, label="obstacle"),
+                    Line2D([], [], ls="", marker="o", ms=11, mfc="none", mec=_rgb(frames.RHO_M),
+                           label=f"action range ρm={data.static.rho_m:g}")]
+    handles.append(Line2D([], [], ls="", marker="*", ms=12, mfc=_rgb(frames.TARGET), mec="black", label="target"))
+    return handles
+
+
 def animate(data: RunData, out: Path, fmt: str, max_frames: int = MAX_FRAMES, fps: int = FPS, dpi: int = 80) -> int:
     """Write the animation; returns the number of frames."""
     if fmt == "mp4" and shutil.which("ffmpeg") is None:
@@ -55,7 +82,8 @@ def animate(data: RunData, out: Path, fmt: str, max_frames: int = MAX_FRAMES, fp
     static, ticks = data.static, data.ticks
     q, n = ticks.q, static.n
     rows = frame_rows(len(ticks), max_frames)
-    fig = Figure(figsize=(6.4, 6.0))
+    fig = Figure(figsize=(6.4, 6.6))
+    fig.subplots_adjust(left=0.1, right=0.97, top=0.94, bottom=0.19)  # the legend below the axes
     ax = fig.add_subplot(1, 1, 1)
     pts = np.concatenate([q.reshape(-1, 2), static.form.obstacles.reshape(-1, 2), static.form.target[None, :]])
     lo, hi = pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0
@@ -76,6 +104,7 @@ def animate(data: RunData, out: Path, fmt: str, max_frames: int = MAX_FRAMES, fp
     srm = ax.scatter([], [], s=160, facecolors="none", edgecolors=[_rgb(frames.SRM)], linewidths=1.5, zorder=5)
     label = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=11, family="monospace")
     ax.set_title(f"{static.name} ({n} agents)" + (" - partial run" if data.partial else ""))
+    fig.legend(handles=legend_handles(data), loc="lower center", ncol=4, fontsize=7.5, frameon=False)
 
     def draw(frame: int) -> None:
         r = rows[frame]

@@ -91,8 +91,10 @@ def test_scenes_follow_the_leader_of_each_tick():
     q, _, alive = hand_trajectory()
     leader = np.array([1, 1, 1] + [0] * (K - 3))  # failover to agent 0 at row 3
     scenes = plots.choose_scenes(q, leader, alive, OBSTACLE, rho_m=1.0)
-    # the leader is now agent 0 (first within range at k = 7); agent 1 is the follower (k = 4)
-    assert [s.index for s in scenes] == [0, 7, 4, K - 1]
+    # the leader is now agent 0 (first within range at k = 7); agent 1 is the follower (k = 4): the
+    # follower's scene comes first, as (b), so that the panels read in time order
+    assert [s.index for s in scenes] == [0, 4, 7, K - 1]
+    assert scenes[1].title == "(b) follower meets an obstacle" and scenes[2].title == "(c) leader meets an obstacle"
 
 
 def test_dead_agents_do_not_meet_obstacles():
@@ -366,3 +368,55 @@ def test_run_without_obstacles(tmp_path):
     run_dir = tmp_path / "empty"
     assert run_sim(scenario, run_dir, plots=True, echo=quiet) == 1  # k_max: completed, not arrived
     assert_figures(run_dir, [run_dir / name for name in FIGURES])
+
+
+# -- paths.png's zoom, the scenes' labels, the GIF's legend -----------------------------------------
+def _drawn_titles(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
+    """The titles of every axes and inset of each figure plots saves, as it saves it."""
+    titles: list[list[str]] = []
+    save = plots._save
+
+    def recorded(fig, path, tight=False):
+        titles.append([a.get_title() for a in fig.axes] + [c.get_title() for a in fig.axes for c in a.child_axes])
+        return save(fig, path, tight)
+
+    monkeypatch.setattr(plots, "_save", recorded)
+    return titles
+
+
+@pytest.mark.parametrize("shape", ["triangle", "hexagon"])
+def test_paths_zoom_on_the_first_obstacle_met_for_the_papers_shapes(shape, tmp_path, monkeypatch):
+    run_dir = tmp_path / shape
+    assert run_sim(resolve(shape), run_dir, plots=False, echo=quiet) == 0
+    titles = _drawn_titles(monkeypatch)
+    plots.plot_paths(plots._load(run_dir), tmp_path / "paths.png")
+    zooms = [t for t in titles[0] if t.startswith("zoom")]
+    assert len(zooms) == 1 and "first obstacle met" in zooms[0]
+
+
+def test_labels_of_close_agents_do_not_overlap():
+    # three agents 6 points apart in a row: the upper-left spot of each would cover its neighbour's label
+    points = np.array([[0.0, 0.0], [6.0, 0.0], [12.0, 0.0]])
+    widths = np.full(3, 20.0)
+    spots = plots.place_labels(points, widths, points)
+    boxes = []
+    for (x, y), w, spot in zip(points, widths, spots):
+        (dx, dy), ha, va = plots.LABEL_SPOTS[spot]
+        x0 = x + dx - (w if ha == "right" else w / 2 if ha == "center" else 0)
+        y0 = y + dy - (9 if va == "top" else 4.5 if va == "center" else 0)
+        boxes.append((x0, y0, x0 + w, y0 + 9))
+    for a in range(3):
+        for b in range(a + 1, 3):
+            A, B = boxes[a], boxes[b]
+            assert min(A[2], B[2]) <= max(A[0], B[0]) or min(A[3], B[3]) <= max(A[1], B[1]), (spots, A, B)
+    assert spots[0] == 0  # the first keeps the usual place
+    assert plots.place_labels(np.array([[0.0, 0.0]]), np.array([20.0]), np.zeros((0, 2))) == [0]
+
+
+def test_gif_frames_have_a_legend(triangle_run):
+    from licm_swarm.view import animate
+    from licm_swarm.view.rundata import load_run
+
+    labels = [h.get_label() for h in animate.legend_handles(load_run(triangle_run))]
+    assert labels[:2] == ["leader", "follower"] and "dead" not in labels  # nobody died in this run
+    assert {"SRM active", "graph edge", "path", "obstacle", "target"} <= set(labels)
