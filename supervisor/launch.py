@@ -571,7 +571,7 @@ class Supervisor:
 
 
 class Progress:
-    """Live view: tick, agents alive, formation error, leader distance, injected loss, rate.
+    """Live view: tick, agents alive, formation error, leader distance, injected loss, tick rate.
 
     Every figure is one the final summary agrees with: the tick's own state, and the loss the
     channel model injected so far (a count that only grows; the final ``injected_loss`` is its last
@@ -608,12 +608,19 @@ class Progress:
 
     @classmethod
     def line(cls, tick: int, alive: int, n: int, err: float, dist: float, injected: int, rate: float) -> str:
-        """At most 79 characters: the last figures go first when they do not fit."""
-        parts = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}",
-                 f"injected loss {injected}", f"{rate:.0f}/s"]
-        while len(parts) > 1 and len("  ".join(parts)) >= cls.WIDTH:
+        """At most 79 characters, the tick and the tick rate always in it: when the figures do not fit,
+        their names are shortened first, then the injected loss, the distance and the error go."""
+        rate_part = f"{rate:.0f} ticks/s"
+        long = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}", f"injected loss {injected}"]
+        medium = [f"tick {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"to target {dist:.3f}", f"loss {injected}"]
+        short = [f"k {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"dist {dist:.3f}", f"lost {injected}"]
+        for parts in (long, medium, short):
+            if len("  ".join([*parts, rate_part])) < cls.WIDTH:
+                return "  ".join([*parts, rate_part])
+        parts = list(short)
+        while len(parts) > 1 and len("  ".join([*parts, f"{rate:.0f}/s"])) >= cls.WIDTH:
             parts.pop()
-        return "  ".join(parts)[: cls.WIDTH - 1]
+        return "  ".join([*parts, f"{rate:.0f}/s"])[: cls.WIDTH - 1]
 
     def update(self, tel: Telemetry, form: Formation, links: LinkStats) -> None:
         if not self.enabled:

@@ -1,0 +1,23 @@
+"""The live progress line of ``up`` (supervisor/launch.py Progress.line): at most 79 columns, the rate always in it."""
+
+from __future__ import annotations
+
+import pytest
+
+from licm_swarm.supervisor.launch import Progress
+
+
+def test_the_usual_line_keeps_the_rate() -> None:
+    # in full it would be 85 columns: the rate was the figure that went, without a word
+    assert Progress.line(120, 3, 3, 0.0123, 17.5, 4, 250.0) == "tick 120  alive 3/3  err 0.012  to target 17.500  loss 4  250 ticks/s"
+    assert Progress.line(5, 3, 3, 0.0123, 1.5, 0, 5.0) == "tick 5  alive 3/3  form. err 0.012  to target 1.500  injected loss 0  5 ticks/s"
+
+
+@pytest.mark.parametrize("tick, n, injected, dist", [
+    (1_234_567, 24, 9_876_543, 1234.5),  # a long soak: every figure wide
+    (10_000_000, 100_000, 10**12, 1e9),  # as wide as the scenario allows
+])
+def test_a_long_line_keeps_the_tick_and_the_rate_within_79_columns(tick, n, injected, dist) -> None:
+    line = Progress.line(tick, n, n, 0.5, dist, injected, 12_345.0)
+    assert len(line) <= 79, line
+    assert str(tick) in line and line.endswith("12345 ticks/s") or line.endswith("12345/s"), line
