@@ -30,7 +30,7 @@ from licm_swarm.view.frames import LinkTicks, RunStatic, SwarmTicks, ideal_links
 
 MODES = ("auto", "native", "web", "rrd")
 BATCH_MAX = 256
-BATCH_SECONDS = 0.1  # the live view lags the run by about this much
+BATCH_SECONDS = 0.1  # what the live view sends lags the run by about this much (what a viewer shows: docs/live-view.md)
 _STOP = object()
 
 

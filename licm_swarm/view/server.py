@@ -74,7 +74,9 @@ class ViewerServer:
     def __enter__(self) -> ViewerServer:
         args = [*rerun_executable(), "--bind", HOST, "--port", str(self.grpc_port)]
         if self.web:
-            args += ["--serve-web", "--web-viewer-port", str(self.web_port)]
+            # a viewer that connects mid-run gets the newest data first: the moment it connected, then the
+            # history (docs/live-view.md)
+            args += ["--serve-web", "--web-viewer-port", str(self.web_port), "--newest-first"]
         args += [str(f) for f in self.files]
         self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
         end = time.monotonic() + self.START_TIMEOUT

@@ -110,3 +110,29 @@ def test_fault_windows_and_frame_rows():
     assert frame_rows(5, 10) == [0, 1, 2, 3, 4]
     rows = frame_rows(1001, 200)
     assert rows[0] == 0 and rows[-1] == 1000 and len(rows) <= 201 and np.all(np.diff(rows) > 0)
+
+
+def test_the_web_viewer_plays_the_newest_data_first_to_a_late_viewer(monkeypatch):
+    """A viewer that connects mid-run is shown the moment it connected first, not tick 0 (docs/live-view.md)."""
+    import subprocess
+
+    from licm_swarm.view import server
+
+    started: list[list[str]] = []
+
+    class Refused(Exception):
+        pass
+
+    def popen(args, **kwargs):
+        started.append(list(args))
+        raise Refused
+
+    monkeypatch.setattr(subprocess, "Popen", popen)
+    viewer = server.ViewerServer(web=True)
+    try:
+        viewer.__enter__()
+    except Refused:
+        pass
+    finally:
+        viewer.close()
+    assert started and "--serve-web" in started[0] and "--newest-first" in started[0]
