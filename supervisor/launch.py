@@ -610,7 +610,7 @@ class Progress:
     def line(cls, tick: int, alive: int, n: int, err: float, dist: float, injected: int, rate: float) -> str:
         """At most 79 characters, the tick and the tick rate always in it: when the figures do not fit,
         their names are shortened first, then the injected loss, the distance and the error go."""
-        rate_part = f"{rate:.0f} ticks/s"
+        rate_part = f"{rate:.0f}/s"
         long = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}", f"injected loss {injected}"]
         medium = [f"tick {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"to target {dist:.3f}", f"loss {injected}"]
         short = [f"k {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"dist {dist:.3f}", f"lost {injected}"]
@@ -618,9 +618,9 @@ class Progress:
             if len("  ".join([*parts, rate_part])) < cls.WIDTH:
                 return "  ".join([*parts, rate_part])
         parts = list(short)
-        while len(parts) > 1 and len("  ".join([*parts, f"{rate:.0f}/s"])) >= cls.WIDTH:
+        while len(parts) > 1 and len("  ".join([*parts, rate_part])) >= cls.WIDTH:
             parts.pop()
-        return "  ".join([*parts, f"{rate:.0f}/s"])[: cls.WIDTH - 1]
+        return "  ".join([*parts, rate_part])[: cls.WIDTH - 1]
 
     def update(self, tel: Telemetry, form: Formation, links: LinkStats) -> None:
         if not self.enabled:

@@ -8,9 +8,9 @@ from licm_swarm.supervisor.launch import Progress
 
 
 def test_the_usual_line_keeps_the_rate() -> None:
-    # in full it would be 85 columns: the rate was the figure that went, without a word
-    assert Progress.line(120, 3, 3, 0.0123, 17.5, 4, 250.0) == "tick 120  alive 3/3  err 0.012  to target 17.500  loss 4  250 ticks/s"
-    assert Progress.line(5, 3, 3, 0.0123, 1.5, 0, 5.0) == "tick 5  alive 3/3  form. err 0.012  to target 1.500  injected loss 0  5 ticks/s"
+    assert Progress.line(120, 3, 3, 0.0123, 17.5, 4, 250.0) == "tick 120  alive 3/3  form. err 0.012  to target 17.500  injected loss 4  250/s"
+    # a wider one: the names are shortened; the rate was the figure that went, without a word
+    assert Progress.line(1200, 3, 3, 0.0123, 117.5, 1234, 2500.0) == "tick 1200  alive 3/3  err 0.012  to target 117.500  loss 1234  2500/s"
 
 
 @pytest.mark.parametrize("tick, n, injected, dist", [
@@ -20,4 +20,4 @@ def test_the_usual_line_keeps_the_rate() -> None:
 def test_a_long_line_keeps_the_tick_and_the_rate_within_79_columns(tick, n, injected, dist) -> None:
     line = Progress.line(tick, n, n, 0.5, dist, injected, 12_345.0)
     assert len(line) <= 79, line
-    assert str(tick) in line and line.endswith("12345 ticks/s") or line.endswith("12345/s"), line
+    assert str(tick) in line and line.endswith("  12345/s"), line
