@@ -8,7 +8,8 @@ from licm_swarm.supervisor.launch import Progress
 
 
 def test_the_usual_line_keeps_the_rate() -> None:
-    assert Progress.line(120, 3, 3, 0.0123, 17.5, 4, 250.0) == "tick 120  alive 3/3  form. err 0.012  to target 17.500  injected loss 4  250/s"
+    full = "tick 120  alive 3/3  form. err 0.012  to target 17.500  injected loss 4  250/s"
+    assert Progress.line(120, 3, 3, 0.0123, 17.5, 4, 250.0) == full
     # a wider one: the names are shortened; the rate was the figure that went, without a word
     assert Progress.line(1200, 3, 3, 0.0123, 117.5, 1234, 2500.0) == "tick 1200  alive 3/3  err 0.012  to target 117.500  loss 1234  2500/s"
 
