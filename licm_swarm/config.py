@@ -378,12 +378,33 @@ def format_validation_error(err: ValidationError) -> str:
         msg = msg[len("Value error, ") :]
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
+        # a key that is missing beside it first (a misspelt required section), else any known key of its section
         missing = [str(e["loc"][-1]) for e in errors if e["type"] == "missing" and tuple(e["loc"][:-1]) == tuple(first["loc"][:-1])]
-        close = difflib.get_close_matches(str(first["loc"][-1]), missing, n=1, cutoff=0.6)
+        typed = str(first["loc"][-1])
+        close = difflib.get_close_matches(typed, missing, n=1, cutoff=0.6) or difflib.get_close_matches(
+            typed, _known_keys(tuple(first["loc"][:-1])), n=1, cutoff=0.6)
         if close:
             msg += f" (did you mean {close[0]}?)"
     more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return f"{loc}: {msg}{more}" if loc else f"{msg}{more}"
+
+
+def _known_keys(section: tuple[Any, ...]) -> list[str]:
+    """The keys of the section at ``section`` (a validation error's location without its last key:
+    ``("gains",)``, ``("faults", 0)``); [] where that is not a section."""
+    import typing
+
+    model: Any = Scenario
+    for part in section:
+        if isinstance(part, int):
+            continue  # an index into a list of sections ([[faults]])
+        field = model.model_fields.get(part) if isinstance(model, type) and issubclass(model, BaseModel) else None
+        if field is None:
+            return []
+        model = field.annotation
+        if typing.get_origin(model) is list:
+            model = typing.get_args(model)[0]
+    return list(model.model_fields) if isinstance(model, type) and issubclass(model, BaseModel) else []
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:

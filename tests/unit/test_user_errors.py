@@ -22,6 +22,11 @@ def test_a_misspelt_section_is_named_first_with_the_key_it_resembles(tmp_path: P
     assert line.index("enviroment") < line.index("environment?")
 
 
+def test_a_misspelt_key_of_a_section_with_defaults_names_the_known_key(tmp_path: Path) -> None:
+    proc = run_cli("validate", "--shape", "triangle", "--set", "gains.epsilonn=0.3", cwd=tmp_path)
+    assert_one_line_error(proc, "--set gains.epsilonn=0.3: unknown key (did you mean epsilon?)")
+
+
 def test_offsets_given_as_pairs_say_the_shape_given_and_the_shape_expected(tmp_path: Path) -> None:
     path = _variant(tmp_path, "offsets = [[-1.5, -1.5, 0.0], [1.5, -1.5, 0.0]]", "offsets = [[-1.5, 1.5], [-1.5, -1.5], [0.0, 0.0]]")
     assert_one_line_error(run_cli("validate", str(path), cwd=tmp_path), "agents.offsets", "given as 3 x 2", "2 x N")
