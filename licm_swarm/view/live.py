@@ -105,7 +105,8 @@ class LiveView:
         if mode in ("native", "web"):
             from licm_swarm.view.server import ViewerServer
 
-            self._server = ViewerServer(web=mode == "web").__enter__()
+            # its log in the run's logs/: a supervisor killed mid-run leaves nothing in the temp dir
+            self._server = ViewerServer(web=mode == "web", log_dir=run_dir / "logs").__enter__()
             sinks.append(rr.GrpcSink(self._server.grpc_url))
             self.echo(f"licm-swarm: live view: {self._server.url}" if mode == "web" else "licm-swarm: live view: native viewer started")
         rec.set_sinks(*sinks, default_blueprint=blueprint(self.static))

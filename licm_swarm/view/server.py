@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 from urllib.parse import quote
 
 from licm_swarm.zsession import free_port
@@ -54,13 +55,20 @@ class ViewerServer:
 
     START_TIMEOUT = 30.0
 
-    def __init__(self, web: bool, files: list[Path] | None = None) -> None:
+    def __init__(self, web: bool, files: list[Path] | None = None, log_dir: Path | None = None) -> None:
+        """``log_dir``: where the viewer's output goes (``viewer.log``, kept: a run's ``logs/``); without
+        it a temporary file, removed by :meth:`close`."""
         self.web = web
         self.files = [Path(f) for f in files or []]
         self.grpc_port = free_port(HOST)
         self.web_port = free_port(HOST) if web else 0
         self.proc: subprocess.Popen | None = None
-        self._log = tempfile.NamedTemporaryFile(prefix="licm-rerun-", suffix=".log", delete=False)
+        self._keep_log = log_dir is not None
+        if log_dir is not None:
+            Path(log_dir).mkdir(parents=True, exist_ok=True)
+            self._log: Any = open(Path(log_dir) / "viewer.log", "w+b")  # closed in close()
+        else:
+            self._log = tempfile.NamedTemporaryFile(prefix="licm-rerun-", suffix=".log", delete=False)
 
     @property
     def grpc_url(self) -> str:
@@ -116,7 +124,8 @@ class ViewerServer:
             except subprocess.TimeoutExpired:
                 pass
         self._log.close()
-        Path(self._log.name).unlink(missing_ok=True)
+        if not self._keep_log:
+            Path(self._log.name).unlink(missing_ok=True)
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         self.close()

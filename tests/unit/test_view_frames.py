@@ -136,3 +136,32 @@ def test_the_web_viewer_plays_the_newest_data_first_to_a_late_viewer(monkeypatch
     finally:
         viewer.close()
     assert started and "--serve-web" in started[0] and "--newest-first" in started[0]
+
+
+def test_the_live_viewers_log_is_in_the_run_directory(monkeypatch, tmp_path):
+    """The live view's viewer writes its log into the run's logs/, not the temp dir: a supervisor killed
+    mid-run (no close) leaves nothing there."""
+    import subprocess
+    import tempfile
+
+    from licm_swarm.view import server
+
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+
+    class Refused(Exception):
+        pass
+
+    def popen(args, **kwargs):
+        raise Refused
+
+    monkeypatch.setattr(subprocess, "Popen", popen)
+    viewer = server.ViewerServer(web=True, log_dir=tmp_path / "run" / "logs")
+    try:
+        viewer.__enter__()
+    except Refused:
+        pass
+    assert list(temp.iterdir()) == []  # before close too: what a SIGKILL would leave
+    viewer.close()
+    assert (tmp_path / "run" / "logs" / "viewer.log").is_file() and list(temp.iterdir()) == []
