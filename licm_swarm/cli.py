@@ -114,23 +114,39 @@ def _check_faults_possible(scenario: Scenario, count: int | None = None) -> None
             fail(f"faults[{i}] ({describe(f)}): {problem}")
 
 
-@app.command()
-def validate(
-    file: Annotated[Path, typer.Argument(help="Scenario TOML file to check.")],
-    set_: SetOpt = None,
-) -> None:
-    """Print the resolved scenario (JSON), or the one-line error."""
-    scenario = load_scenario(None, file, None, set_)
-    typer.echo(json.dumps(scenario_to_dict(scenario), indent=2))
-    _warn(scenario)
-
-
 def _warn(scenario: Scenario) -> None:
-    """Say, before a run, what in the scenario keeps it from working (stderr; the run still goes)."""
+    """Before a run: a target that can never be reached is one line and exit 2; what works against the
+    run - its placement, its channel, its formation graph and gains - is warned about on stderr (the
+    run still goes: it may be the point of a study)."""
+    from licm_swarm import feasibility
     from licm_swarm.supervisor.results import scenario_warnings
 
+    problem = feasibility.unreachable_target(scenario)
+    if problem:
+        fail(problem)
     for line in scenario_warnings(scenario):
         typer.echo(line, err=True)
+
+
+@app.command()
+def validate(
+    file: Annotated[Optional[Path], typer.Argument(help="Scenario TOML file to check (or --shape / --config).")] = None,
+    shape: ShapeOpt = None,
+    agents: AgentsOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+) -> None:
+    """Print the resolved scenario (JSON) and, on stderr, what would work against its run; or the one-line error.
+
+    Every key, its type, default and range: docs/scenario.md."""
+    if file is not None and config is not None:
+        fail(f"validate {file} --config {config}: give the scenario file once (FILE or --config)")
+    config = file if file is not None else config
+    if config is None and shape is None:
+        fail("validate: give a scenario FILE, --config FILE or --shape NAME (e.g. licm-swarm validate --shape hexagon)")
+    scenario = load_scenario(shape, config, agents, set_)
+    _warn(scenario)
+    typer.echo(json.dumps(scenario_to_dict(scenario), indent=2))
 
 
 @app.command()
@@ -241,6 +257,9 @@ def _scenario_with_faults(
     if not failover:
         overrides.append("agents.failover=false")
     scenario = load_scenario(shape, config, agents, overrides)
+    if rate is not None and scenario.clock.mode != "realtime":
+        fail(f"--rate {rate:g}: the lockstep clock has no rate (each tick waits for every agent); "
+             "add --clock realtime for a fixed tick rate")
     _check_faults_possible(scenario)
     try:
         extra = cli_faults(delay, jitter, loss, burst, kill or [], freeze or [], partition or [], restart_after,
@@ -280,7 +299,8 @@ def up(
     plots: PlotOpt = True,
     clock: Annotated[Optional[str], typer.Option(
         "--clock", help="lockstep (reproducible barrier) or realtime (fixed rate).")] = None,
-    rate: Annotated[Optional[float], typer.Option("--rate", help="Realtime tick rate in Hz.")] = None,
+    rate: Annotated[Optional[float], typer.Option(
+        "--rate", help="Tick rate in Hz of the realtime clock (with --clock realtime; refused with lockstep).")] = None,
     delay: Annotated[Optional[str], typer.Option("--delay", help="Delay every link by D ticks: D, D@START or D@START:END.")] = None,
     jitter: Annotated[int, typer.Option("--jitter", help="Extra uniform delay 0..J ticks (with --delay).")] = 0,
     loss: Annotated[Optional[str], typer.Option("--loss", help="Bernoulli loss on every link: P, P@START or P@START:END.")] = None,
@@ -338,7 +358,7 @@ def up(
     if secure:  # the scenario's [zenoh] endpoints too
         _up_secure_checks(topology, list(outside["listen"]), list(outside["connect"]), wait_for, None, run_id)
     if secure_dir is not None:
-        _secure_dir_fits(secure_dir, run_id, scenario.n)
+        _secure_dir_fits(secure_dir, run_id, scenario.n, list(outside["listen"]))
     live = _live_view(scenario, view)
     try:
         code = run_up(scenario, out, UpOptions(topology=topology, plots=plots, progress=progress, run_id=run_id, force_out=force,
@@ -377,11 +397,21 @@ def _up_secure_checks(topology: str | None, listen: list[str] | None, connect: l
     return creds.run_id
 
 
-def _secure_dir_fits(secure_dir: Path, run_id: str | None, n: int) -> None:
+def _secure_dir_fits(secure_dir: Path, run_id: str | None, n: int, listen: list[str]) -> None:
+    """``up --secure-dir DIR``: made for this run, and its router certificate names the host every
+    process reaches the hub at (and the --listen hosts): checked before anything starts."""
     from licm_swarm import secure
+    from licm_swarm.supervisor.launch import UpOptions
 
     try:
-        secure.check_run(secure.resolve(secure_dir, secure.ROUTER), run_id or "", n)
+        creds = secure.resolve(secure_dir, secure.ROUTER)
+        secure.check_run(creds, run_id or "", n)
+        hosts = {UpOptions.host: "where every process of the run reaches up's router"}
+        for endpoint in listen:
+            host = secure.endpoint_host(endpoint)
+            if host is not None:
+                hosts.setdefault(host, f"where --listen {endpoint} is reached")
+        secure.check_hosts(creds, hosts, f"--secure-dir {secure_dir}")
     except secure.SecureError as exc:
         fail(str(exc))
 
@@ -781,8 +811,10 @@ def secure_init(
     set_: SetOpt = None,
     run_id: Annotated[str, typer.Option("--run-id", help="The run id the access rules are made for.", envvar="LICM_RUN_ID")] = "default",
     host: Annotated[Optional[list[str]], typer.Option(
-        "--host", help="A name or address the router is reached at (repeatable; its certificate's subjectAltName). "
-                       "Default: localhost, 127.0.0.1, router, world (compose's service names).")] = None,
+        "--host", help="A name or address the router is reached at (repeatable; its certificate's subjectAltName), "
+                       "beside localhost and 127.0.0.1. Default: localhost, 127.0.0.1, router, world (compose's service names).")] = None,
+    loopback: Annotated[bool, typer.Option(
+        "--loopback/--no-loopback", help="Keep localhost and 127.0.0.1 beside the --host names (this machine can run it).")] = True,
     days: Annotated[int, typer.Option("--days", min=1, max=3650, help="Validity of the certificates.")] = 30,
 ) -> None:
     """Generate a secure run's CA, certificates, passwords and the router's access rules (from the scenario) into DIRECTORY."""
@@ -790,14 +822,19 @@ def secure_init(
 
     _check_run_id(run_id)
     scenario = load_scenario(shape, config, agents, set_)
+    asked = tuple(host) if host else secure.DEFAULT_HOSTS
+    hosts = tuple(dict.fromkeys((*secure.LOOPBACK_HOSTS, *asked) if loopback else
+                                (h for h in asked if h not in secure.LOOPBACK_HOSTS)))
+    if not hosts:
+        fail("secure init --no-loopback: give the router's --host names (there is no other)")
     try:
-        written = secure.init(directory, run_id, scenario.n, tuple(host) if host else secure.DEFAULT_HOSTS, days)
+        written = secure.init(directory, run_id, scenario.n, hosts, days)
     except secure.SecureError as exc:
         fail(str(exc))
     except OSError as exc:
         fail(f"{directory}: {exc.strerror or exc}")
     # names only: nothing secret is ever printed
-    typer.echo(f"{directory}: CA, router certificate ({', '.join(host or secure.DEFAULT_HOSTS)}), credentials of "
+    typer.echo(f"{directory}: CA, router certificate ({', '.join(hosts)}), credentials of "
                f"world, supervisor and agents 1..{scenario.n}, access rules for run {run_id!r} ({len(written)} files; "
                f"private keys and passwords mode 0600)")
 

@@ -38,6 +38,7 @@ from licm_swarm.supervisor.faults import ProcessFaults
 from licm_swarm.supervisor.figures import verdict
 from licm_swarm.supervisor.monitor import Intake, LinkStats, Telemetry, counts_by_reason
 from licm_swarm.supervisor.results import RunWriter, default_run_dir
+from licm_swarm.supervisor.spill import SPILL_DIR
 from licm_swarm.zsession import AccessRefused, Endpoints, free_port, open_session
 
 COMPLETE_REASONS = ("arrived", "k_max")
@@ -281,7 +282,7 @@ class Supervisor:
         writer = None if attach else self._open_writer()
         if self.options.view is not None and writer is not None:  # --view: the viewer, started with the run directory
             self.options.view.start(self.run_dir)
-        links = LinkStats(n)
+        links = LinkStats(n, self.run_dir / SPILL_DIR / "links")
         session = None
         reason = "interrupted"
         status: dict[str, Any] = {}
@@ -362,6 +363,7 @@ class Supervisor:
                 return 130 if reason.startswith("interrupted") else 2 if reason == "refused" else 3
             return self._finish(writer, links, reason, status)
         finally:
+            links.close()  # written by _finish (or never): nothing of it outlives the run
             for s, h in previous.items():
                 signal.signal(s, h)
 
@@ -587,7 +589,7 @@ class Supervisor:
 
 
 class Progress:
-    """Live view: tick, agents alive, formation error, leader distance, injected loss, rate.
+    """Live view: tick, agents alive, formation error, leader distance, injected loss, tick rate.
 
     Every figure is one the final summary agrees with: the tick's own state, and the loss the
     channel model injected so far (a count that only grows; the final ``injected_loss`` is its last
@@ -624,12 +626,19 @@ class Progress:
 
     @classmethod
     def line(cls, tick: int, alive: int, n: int, err: float, dist: float, injected: int, rate: float) -> str:
-        """At most 79 characters: the last figures go first when they do not fit."""
-        parts = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}",
-                 f"injected loss {injected}", f"{rate:.0f}/s"]
-        while len(parts) > 1 and len("  ".join(parts)) >= cls.WIDTH:
+        """At most 79 characters, the tick and the tick rate always in it: when the figures do not fit,
+        their names are shortened first, then the injected loss, the distance and the error go."""
+        rate_part = f"{rate:.0f}/s"
+        long = [f"tick {tick}", f"alive {alive}/{n}", f"form. err {err:.3f}", f"to target {dist:.3f}", f"injected loss {injected}"]
+        medium = [f"tick {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"to target {dist:.3f}", f"loss {injected}"]
+        short = [f"k {tick}", f"alive {alive}/{n}", f"err {err:.3f}", f"dist {dist:.3f}", f"lost {injected}"]
+        for parts in (long, medium, short):
+            if len("  ".join([*parts, rate_part])) < cls.WIDTH:
+                return "  ".join([*parts, rate_part])
+        parts = list(short)
+        while len(parts) > 1 and len("  ".join([*parts, rate_part])) >= cls.WIDTH:
             parts.pop()
-        return "  ".join(parts)[: cls.WIDTH - 1]
+        return "  ".join([*parts, rate_part])[: cls.WIDTH - 1]
 
     def update(self, tel: Telemetry, form: Formation, links: LinkStats) -> None:
         if not self.enabled:

@@ -30,7 +30,7 @@ from licm_swarm.view.frames import LinkTicks, RunStatic, SwarmTicks, ideal_links
 
 MODES = ("auto", "native", "web", "rrd")
 BATCH_MAX = 256
-BATCH_SECONDS = 0.1  # the live view lags the run by about this much
+BATCH_SECONDS = 0.1  # what the live view sends lags the run by about this much (what a viewer shows: docs/live-view.md)
 _STOP = object()
 
 
@@ -105,7 +105,8 @@ class LiveView:
         if mode in ("native", "web"):
             from licm_swarm.view.server import ViewerServer
 
-            self._server = ViewerServer(web=mode == "web").__enter__()
+            # its log in the run's logs/: a supervisor killed mid-run leaves nothing in the temp dir
+            self._server = ViewerServer(web=mode == "web", log_dir=run_dir / "logs").__enter__()
             sinks.append(rr.GrpcSink(self._server.grpc_url))
             self.echo(f"licm-swarm: live view: {self._server.url}" if mode == "web" else "licm-swarm: live view: native viewer started")
         rec.set_sinks(*sinks, default_blueprint=blueprint(self.static))
