@@ -231,6 +231,19 @@ def velocity_estimate(history: list[tuple[int, float, float]], window: int, dt: 
     return None
 
 
+NEVER = 1 << 40  # SrmState.since of an agent that never triggered
+
+
+def repeat_ticks(params: LawParams) -> int:
+    """A trigger this many ticks or fewer after the agent's last one is a repeat: the first kick did not get it out."""
+    return 2 * (params.srm_stall_window + params.srm_hold)
+
+
+def gentle_share(params: LawParams) -> float:
+    """The share of |Gamma| a ``licm`` follower's first kick has: its detour no faster than the leader's bounded speed."""
+    return min(1.0, params.leader_speed / params.srm_magnitude)
+
+
 @dataclass(frozen=True)
 class SrmState:
     """Per-agent memory of the stress response mechanism (all arrays of length B).
@@ -240,6 +253,7 @@ class SrmState:
     direction: (B, 2) unit direction of Gamma chosen when it triggered.
     anchor: (B, 2) position at the start of the current progress window; age: ticks since then.
     repelled: (B,) whether repulsion acted at any tick of the current progress window.
+    since: (B,) ticks since the agent's last trigger (a trigger soon after another is a repeat).
     """
 
     stuck: np.ndarray
@@ -248,16 +262,18 @@ class SrmState:
     anchor: FloatArray
     age: np.ndarray
     repelled: np.ndarray
+    since: np.ndarray
 
     @classmethod
     def initial(cls, n: int, q: FloatArray | None = None) -> SrmState:
         anchor = np.zeros((n, 2)) if q is None else np.array(q, dtype=float)
         age = np.full(n, -1 if q is None else 0, dtype=np.int64)  # -1: anchor not set yet
-        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)), anchor, age, np.zeros(n, dtype=bool))
+        return cls(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros((n, 2)), anchor, age, np.zeros(n, dtype=bool),
+                   np.full(n, NEVER, dtype=np.int64))
 
     def take(self, index: np.ndarray) -> SrmState:
         return SrmState(self.stuck[index], self.hold[index], self.direction[index], self.anchor[index], self.age[index],
-                        self.repelled[index])
+                        self.repelled[index], self.since[index])
 
 
 def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) -> np.ndarray:
@@ -275,7 +291,7 @@ def local_minimum(goal: FloatArray, repulsive: FloatArray, params: LawParams) ->
 
 
 def stress_response(
-    q: FloatArray, goal: FloatArray, repulsive: FloatArray, state: SrmState, params: LawParams
+    q: FloatArray, goal: FloatArray, repulsive: FloatArray, state: SrmState, params: LawParams, gentle: np.ndarray | None = None
 ) -> tuple[FloatArray, SrmState, np.ndarray]:
     """SRM, eq. (9): Gamma while a local minimum persists, with hysteresis.
 
@@ -288,9 +304,11 @@ def stress_response(
       falls into in front of an obstacle, where the resultant never gets small.
 
     Gamma then stays on for ``srm_hold`` ticks in a fixed direction - the goal force turned +90
-    degrees, which breaks the symmetry of a collinear attraction/repulsion pair.  The ``licm`` law
-    releases it earlier, at the first tick no repulsion acts: the agent is past the obstacle, and
-    going on sideways would only take it out of its place.
+    degrees, which breaks the symmetry of a collinear attraction/repulsion pair.  Agents marked
+    ``gentle`` (the ``licm`` law's followers) kick with :func:`gentle_share` of |Gamma| at a first
+    trigger, and in full at a repeat (:func:`repeat_ticks`): a detour at full speed takes a follower
+    far out of its place, but a tight spot needs the full kick.  ``direction`` holds Gamma's
+    direction times that share.
 
     Returns
     -------
@@ -321,14 +339,16 @@ def stress_response(
     hold = np.maximum(state.hold - 1, 0)
     triggered = ((stuck >= params.srm_window) | stalled) & (hold == 0)
     perpendicular = np.stack([-goal[:, 1], goal[:, 0]], axis=1) / np.where(goal_norm > 0, goal_norm, 1.0)[:, None]
+    if gentle is not None:
+        first = gentle & (state.since >= repeat_ticks(params))
+        perpendicular = np.where(first[:, None], perpendicular * gentle_share(params), perpendicular)
     direction = np.where(triggered[:, None], perpendicular, state.direction)
     hold = np.where(triggered, params.srm_hold, hold)
     stuck = np.where(triggered, 0, stuck)
-    if params.law != "paper":  # released once the agent is clear of every source of repulsion
-        hold = np.where(~triggered & (norm2(repulsive) == 0.0), 0, hold)
+    since = np.where(triggered, 0, np.minimum(state.since + 1, NEVER))
     active = hold > 0
     gamma = np.where(active[:, None], params.srm_magnitude * direction, 0.0)
-    return gamma, SrmState(stuck, hold, direction, anchor, age, repelled), triggered
+    return gamma, SrmState(stuck, hold, direction, anchor, age, repelled, since), triggered
 
 
 @dataclass(frozen=True)
@@ -422,16 +442,15 @@ def licm_commands(inputs: ControlInputs, state: SrmState, params: LawParams) -> 
         mean_v = (scatter_sum(n, inputs.vel_owner, inputs.vel) / np.where(count > 0, count, 1.0)[:, None]) * params.feedforward_gain
         goal = np.where(leader, pull + kappa * c, epsilon * c + mean_v)
     repulsive = params.mu * f
-    gamma, srm, triggered = stress_response(q, goal, repulsive, state, params)
+    gentle = ~inputs.is_leader if params.law != "paper" else None
+    gamma, srm, triggered = stress_response(q, goal, repulsive, state, params, gentle)
     if params.law == "paper":
         u = saturate(goal + repulsive + gamma, params.v_max)
     else:  # licm: the leader's Gamma joins its bounded goal term, so that its detour does not outrun the formation
         # (a second saturation of an already bounded pull could move its last bit: only with Gamma on)
         detour = np.where((srm.hold > 0)[:, None], saturate(pull + gamma, params.leader_speed), pull)
         lead_u = detour + kappa * c + repulsive
-        # a follower's kick is bounded as the leader's is: its detour no faster than the formation moves
-        kick = np.where((srm.hold > 0)[:, None], saturate(gamma, params.leader_speed), gamma)
-        u = saturate(np.where(leader, lead_u, goal + repulsive + kick), params.v_max)
+        u = saturate(np.where(leader, lead_u, goal + repulsive + gamma), params.v_max)
     return ControlOutputs(u, srm, triggered, srm.hold > 0, goal, repulsive, (tx, ty))
 
 
@@ -472,17 +491,20 @@ class SrmOne(NamedTuple):
     anchor: tuple[float, float] = (0.0, 0.0)
     age: int = -1  # -1: anchor not set yet
     repelled: bool = False
+    since: int = NEVER
 
     @classmethod
     def of(cls, state: SrmState, i: int = 0) -> SrmOne:
         dx, dy = state.direction[i].tolist()
         ax, ay = state.anchor[i].tolist()
-        return cls(int(state.stuck[i]), int(state.hold[i]), (dx, dy), (ax, ay), int(state.age[i]), bool(state.repelled[i]))
+        return cls(int(state.stuck[i]), int(state.hold[i]), (dx, dy), (ax, ay), int(state.age[i]), bool(state.repelled[i]),
+                   int(state.since[i]))
 
     def batch(self) -> SrmState:
         """As a batch of one."""
         return SrmState(np.array([self.stuck], dtype=np.int64), np.array([self.hold], dtype=np.int64), np.array([self.direction]),
-                        np.array([self.anchor]), np.array([self.age], dtype=np.int64), np.array([self.repelled]))
+                        np.array([self.anchor]), np.array([self.age], dtype=np.int64), np.array([self.repelled]),
+                        np.array([self.since], dtype=np.int64))
 
 
 class OneCommand(NamedTuple):
@@ -568,23 +590,21 @@ def one_agent_command(
             anx, any_, age, repelled = qx, qy, 0, False
         hold = max(hold - 1, 0)
         triggered = (stuck >= p.srm_window or stalled) and hold == 0
+        since = min(state.since + 1, NEVER)
         if triggered:
             denom = goal_norm if goal_norm > 0 else 1.0
             dirx, diry = -gy / denom, gx / denom
-            hold, stuck = p.srm_hold, 0
-        elif p.law != "paper" and not _norm(rx, ry) > 0.0:
-            hold = 0
+            if p.law != "paper" and not is_leader and state.since >= repeat_ticks(p):  # a follower's first kick: gentle
+                share = gentle_share(p)
+                dirx, diry = dirx * share, diry * share
+            hold, stuck, since = p.srm_hold, 0, 0
         gamx, gamy = (p.srm_magnitude * dirx, p.srm_magnitude * diry) if hold > 0 else (0.0, 0.0)
-        state = SrmOne(stuck, hold, (dirx, diry), (anx, any_), age, repelled)
+        state = SrmOne(stuck, hold, (dirx, diry), (anx, any_), age, repelled, since)
     else:
         gamx = gamy = 0.0
     if is_leader and p.law != "paper":  # the batch path's order: (sat(pull + Gamma) + k c) + repulsion
         bx, by = saturate_one(px + gamx, py + gamy, p.leader_speed) if state.hold > 0 else (px, py)
         u = saturate_one((bx + k * cx) + rx, (by + k * cy) + ry, p.v_max)
-    elif p.law != "paper":
-        if state.hold > 0:
-            gamx, gamy = saturate_one(gamx, gamy, p.leader_speed)
-        u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
     else:
         u = saturate_one((gx + rx) + gamx, (gy + ry) + gamy, p.v_max)
     return OneCommand(u, state, triggered, state.hold > 0, (gx, gy), (rx, ry), (tx, ty))

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from licm_swarm.agent.control import (
+    NEVER,
     ControlInputs,
     LawParams,
     SrmState,
@@ -506,7 +507,8 @@ def test_srm_counts_one_trigger_per_activation():
 def test_srm_disabled_gives_zero_and_leaves_state():
     p = params(srm_enabled=False, srm_window=1, srm_stall_window=1)
     goal, rep = _lmp_pair()
-    state = SrmState(np.array([7]), np.array([3]), np.array([[0.0, 1.0]]), np.array([[0.0, 0.0]]), np.array([19]), np.array([True]))
+    state = SrmState(np.array([7]), np.array([3]), np.array([[0.0, 1.0]]), np.array([[0.0, 0.0]]), np.array([19]), np.array([True]),
+                     np.array([NEVER]))
     g, new, t = stress_response(HERE, goal, rep, state, p)
     np.testing.assert_array_equal(g, [[0.0, 0.0]])
     assert not t.any()
@@ -770,6 +772,9 @@ def test_batch_equals_single_agent_bit_for_bit(seed, law, step_bound):
         rng.uniform(-2.0, 2.0, size=(b, 2)),
         rng.integers(-1, 3, size=b).astype(I64),  # includes -1: anchor not set yet
         rng.random(b) < 0.5,
+        # ticks since the last trigger, from a stream of their own (the ticks' draws stay as they were):
+        # some followers kick gently, some in full
+        np.random.default_rng(seed + 100).choice([0, 5, 10**6], size=b).astype(I64),
     )
     single_states = [batch_state.take(np.array([i])) for i in range(b)]
     triggers = active = stall_triggers = 0
@@ -782,7 +787,7 @@ def test_batch_equals_single_agent_bit_for_bit(seed, law, step_bound):
                 assert _same_bits(getattr(out, name)[i : i + 1], getattr(one, name)), (name, i)
             if inp.is_leader[i]:
                 assert out.target == one.target
-            for name in ("stuck", "hold", "direction", "anchor", "age", "repelled"):
+            for name in ("stuck", "hold", "direction", "anchor", "age", "repelled", "since"):
                 assert _same_bits(getattr(out.srm, name)[i : i + 1], getattr(one.srm, name)), (name, i)
             single_states[i] = one.srm
         batch_state = out.srm
