@@ -29,7 +29,7 @@ from typing import Mapping, NamedTuple
 
 import zenoh
 
-from licm_swarm import logs, seal, secure, wire
+from licm_swarm import auth, logs, seal, secure, wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
@@ -194,8 +194,11 @@ class AgentBrain:
 class AgentNode:
     """The process shell around :class:`AgentBrain`: Zenoh session, token, callbacks, shutdown."""
 
-    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False) -> None:
+    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False,
+                 key: bytes | None = None) -> None:
         self.scenario = scenario
+        # the run key (licm_swarm/auth.py); without one (tests, benchmarks) a key of its own, which no other role holds
+        self.auth = auth.Auth(key if key is not None else auth.new_key())
         self.brain = AgentBrain(scenario, agent_id)
         self.rejoin = rejoin
         self.keys = wire.Keys(run_id)
@@ -216,20 +219,29 @@ class AgentNode:
         key = str(sample.key_expr)
         brain = self.brain
         try:
+            if key != self.state_key and key != self.rx_key:
+                brain.rejects["bad_key"] += 1
+                return
+            payload = sample.payload.to_bytes()
+            if not self.auth.verify(key, payload, sample.attachment):
+                brain.rejects["unauthenticated"] += 1  # not the world's: it must not win the tick's race
+                return
             if key == self.state_key:
-                reply = brain.on_state(wire.decode(sample.payload.to_bytes(), wire.StateMsg, brain.id))
+                reply = brain.on_state(wire.decode(payload, wire.StateMsg, brain.id))
                 if reply is not None:
                     self.pub_pose.put(wire.encode_raw(reply))
-            elif key == self.rx_key:
-                reply = brain.on_rx(wire.decode_rx(sample.payload.to_bytes(), brain.id))
+            else:
+                reply = brain.on_rx(wire.decode_rx(payload, brain.id))
                 if reply is not None:
                     self.pub_cmd.put(wire.encode_raw(reply))
-            else:
-                brain.rejects["bad_key"] += 1
         except wire.Reject as rej:
             brain.rejects[rej.reason] += 1
 
     def _on_ctl(self, sample: zenoh.Sample) -> None:
+        if not self.auth.sample_ok(sample):  # a stop from outside the run changes nothing
+            with self.lock:
+                self.brain.rejects["unauthenticated"] += 1
+            return
         try:
             msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
         except wire.Reject as rej:
@@ -269,9 +281,9 @@ class AgentNode:
             for a in range(1, self.brain.form.n + 1):
                 self.brain.on_membership(a, False)
         with closing(session, log):
-            self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
-            self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
-            subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = [
+            self.pub_pose = auth.Publisher(session.declare_publisher(self.keys.pose(self.brain.id)), self.auth)
+            self.pub_cmd = auth.Publisher(session.declare_publisher(self.keys.cmd(self.brain.id)), self.auth)
+            subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None] | auth.Publisher] = [self.pub_pose, self.pub_cmd,
                 session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
                 session.declare_subscriber(self.keys.ctl, self._on_ctl),
                 session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),
@@ -284,7 +296,7 @@ class AgentNode:
                         with self.lock:
                             self.brain.on_membership(seen, True)
             mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
-            subs.append(seal.declare(session, self.keys.prefix, mine))
+            subs.append(seal.declare(session, self.keys.prefix, mine, self.auth))
             # declared last: whoever sees the token also sees the subscribers above
             settle_heap()
             token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
@@ -294,7 +306,12 @@ class AgentNode:
                 while not self.stop.wait(0.05 if not checked else 0.2):
                     if self.world_seen and not checked:  # the world runs this agent's scenario?
                         checked = True
-                        problems = seal.check(session, self.keys.prefix, mine, ["world"])
+                        attacks: list[str] = []
+                        problems = seal.check(session, self.keys.prefix, mine, ["world"], self.auth, attacks=attacks)
+                        for line in attacks:  # someone answered for the world: counted and said, never blamed on it
+                            with self.lock:
+                                self.brain.rejects["unauthenticated"] += 1
+                            log.warning("seal query: %s", line)
                         if problems:
                             log.error("refused: %s", problems[0])
                             refused = True
@@ -399,6 +416,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", action="append", default=[])
     parser.add_argument("--secure", type=Path, help="credentials directory of a secure run (licm_swarm/secure.py)")
     parser.add_argument("--rejoin", action="store_true", help="restarted after a crash: learn who is alive first")
+    parser.add_argument("--key-file", type=Path, help="the run key (licm_swarm/auth.py); a child of up gets it from the launcher")
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
@@ -409,8 +427,8 @@ def main(argv: list[str] | None = None) -> int:
         ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))
         if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
             ep = secure.role_endpoints(ep, args.secure, f"agent-{args.id}", args.run_id, scenario.n)
-        node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin)
-    except (ConfigError, ValueError, secure.SecureError) as exc:
+        node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin, key=auth.load_key(args.key_file, ep.secure))
+    except (ConfigError, ValueError, secure.SecureError, auth.NoKey) as exc:
         log.error("%s", exc)
         return 2
     for sig in (signal.SIGTERM, signal.SIGINT):

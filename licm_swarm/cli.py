@@ -170,6 +170,21 @@ SecureOpt = Annotated[Optional[Path], typer.Option(
     envvar="LICM_SECURE_DIR")]
 
 
+KeyFileOpt = Annotated[Optional[Path], typer.Option(
+    "--key-file", help="The run key, the same file for every role of the run (make it with `licm-swarm key FILE`; mode 0600). "
+                       "A secure run's roles find it in their credentials directory (run.key).", envvar="LICM_KEY_FILE")]
+
+
+def _run_key(key_file: Path | None, ep) -> bytes:
+    """The run key of a role started by hand (licm_swarm/auth.py), or one line and exit 2 (never the key)."""
+    from licm_swarm import auth
+
+    try:
+        return auth.load_key(key_file, ep.secure)
+    except auth.NoKey as exc:
+        fail(str(exc))
+
+
 def _secure(ep, path: Path | None, role: str, run_id: str | None = None, n: int | None = None):
     """``--secure``: the role's endpoints with its credentials (licm_swarm/secure.py), or one line and exit 2."""
     if path is None:
@@ -438,6 +453,7 @@ def supervise(
     progress: Annotated[bool, typer.Option("--progress/--quiet", help="Live progress view.")] = True,
     force: ForceOpt = False,
     secure_dir: SecureOpt = None,
+    key_file: KeyFileOpt = None,
 ) -> None:
     """Supervise roles started elsewhere: wait for their tokens, start, watch and record the run.
 
@@ -453,8 +469,10 @@ def supervise(
     _check_process_faults_supported(
         scenario, "supervise", "it owns no process (the roles run elsewhere); remove them, or run the scenario with licm-swarm up")
     ep = _secure(_role_endpoints(scenario, mode or "client", connect, listen, wait), secure_dir, "supervisor", run_id, scenario.n)
+    key = _run_key(key_file, ep)
     zsession.announce("supervise", f"the world's and agents 1..{scenario.n}'s liveliness tokens (up to {wait:g} s), run {run_id!r}")
-    code = run_up(scenario, out, UpOptions(plots=plots, progress=progress, run_id=run_id, attach=ep, startup_timeout=wait, force_out=force))
+    code = run_up(scenario, out, UpOptions(plots=plots, progress=progress, run_id=run_id, attach=ep, startup_timeout=wait, force_out=force,
+                                           key=key))
     raise typer.Exit(code)
 
 
@@ -470,6 +488,7 @@ def world(
     run_id: RunIdOpt = "default",
     wait: WaitOpt = 60.0,
     secure_dir: SecureOpt = None,
+    key_file: KeyFileOpt = None,
 ) -> None:
     """The world role alone (e.g. in a container); with --mode router it is also the Zenoh router."""
     from licm_swarm import zsession
@@ -481,9 +500,10 @@ def world(
     scenario = load_scenario(shape, config, agents, set_)
     ep = _secure(_role_endpoints(scenario, mode, connect, listen, wait), secure_dir, "world", run_id, scenario.n)
     timeout = max(wait, 60.0)
+    key = _run_key(key_file, ep)
     zsession.announce("world", f"the supervisor's start and agents 1..{scenario.n} (up to {timeout:g} s), run {run_id!r}")
     assert run_id is not None  # the option's default is "default"
-    raise typer.Exit(World(scenario, run_id, ep, startup_timeout=timeout).run())
+    raise typer.Exit(World(scenario, run_id, ep, startup_timeout=timeout, key=key).run())
 
 
 @app.command()
@@ -500,6 +520,7 @@ def agent(
     wait: WaitOpt = 60.0,
     rejoin: Annotated[bool, typer.Option("--rejoin", help="Restarted after a crash: learn who is alive first.")] = False,
     secure_dir: SecureOpt = None,
+    key_file: KeyFileOpt = None,
 ) -> None:
     """One agent role alone (e.g. in a container)."""
     import signal as _signal
@@ -514,9 +535,10 @@ def agent(
     if not 1 <= agent_id <= scenario.n:
         fail(f"--id {agent_id}: not an agent id in 1..{scenario.n}")
     ep = _secure(_role_endpoints(scenario, mode, connect, listen, wait), secure_dir, f"agent-{agent_id}", run_id, scenario.n)
+    key = _run_key(key_file, ep)
     zsession.announce(f"agent {agent_id}", f"the world's ticks (they start when the supervisor starts the run), run {run_id!r}")
     assert run_id is not None  # the option's default is "default"
-    node = AgentNode(scenario, agent_id, run_id, ep, rejoin)
+    node = AgentNode(scenario, agent_id, run_id, ep, rejoin, key=key)
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         if _signal.getsignal(sig) is not _signal.SIG_IGN:
             _signal.signal(sig, lambda *_: node.stop.set())
@@ -763,6 +785,23 @@ def export(
 
 secure_app = typer.Typer(no_args_is_help=True, help="Credentials of secure runs (TLS, mTLS, user/password, access control).")
 app.add_typer(secure_app, name="secure")
+
+
+@app.command()
+def key(path: Annotated[Path, typer.Argument(help="New file for the run key (mode 0600; an existing file is never overwritten).")]) -> None:
+    """Make a run key for roles started by hand: give the same file to every role (--key-file, env LICM_KEY_FILE).
+
+    Every message of a run carries a MAC made with it (docs/protocol.md, Security); `licm-swarm up`
+    makes its own key and needs none.  The key is never printed."""
+    from licm_swarm import auth
+
+    try:
+        auth.write_key_file(path)
+    except FileExistsError:
+        fail(f"{path}: exists; give a new file (a key is never overwritten)")
+    except OSError as exc:
+        fail(f"{path}: {exc.strerror or exc}")
+    typer.echo(f"{path}: a new run key (mode 0600); give it to every role: --key-file {path}")
 
 
 @secure_app.command("init")

@@ -12,7 +12,7 @@ and network threads) or a BLAS thread pool would leave locks held in the child. 
 never opens a session, starts numpy's BLAS with one thread, and checks before every fork that
 it is still single-threaded (:func:`single_threaded`); if not, it refuses the request.
 
-Protocol (one JSON object per line): requests on stdin ``{"name", "module", "argv", "log"}``,
+Protocol (one JSON object per line): requests on stdin ``{"name", "module", "argv", "log", "env"}``,
 answers on stdout ``{"spawned": name, "pid": P}`` or ``{"refused": name, "why": ...}``, and
 ``{"exited": P, "code": C}`` when a child ends (C as ``subprocess`` gives it: negative for a
 signal).  End of stdin (the supervisor closed it, or died) stops every child still running
@@ -52,7 +52,7 @@ def single_threaded() -> bool:
         return False
 
 
-def _run_child(module: str, argv: list[str], log: str, answers: int, wake: tuple[int, int]) -> None:
+def _run_child(module: str, argv: list[str], log: str, answers: int, wake: tuple[int, int], env: dict[str, str]) -> None:
     """In the forked child: its own output, signals as a fresh process has them, then the role's main."""
     code = 1
     try:
@@ -70,6 +70,7 @@ def _run_child(module: str, argv: list[str], log: str, answers: int, wake: tuple
         for stream in (sys.stdout, sys.stderr):
             stream.reconfigure(write_through=True)  # type: ignore[union-attr]  # as PYTHONUNBUFFERED would
         os.environ[ENV_SUPERVISED] = str(os.getppid())  # the launcher: it reaps us; we die with it
+        os.environ.update(env)  # e.g. the run key, which must not be in argv (the role clears it when it reads it)
         result = importlib.import_module(module).main(argv)
         code = result if isinstance(result, int) else 0
     except SystemExit as exc:
@@ -169,7 +170,8 @@ def serve() -> int:
                     continue
                 pid = os.fork()
                 if pid == 0:
-                    _run_child(req["module"], list(req["argv"]), req["log"], answers, wake)
+                    env = req.get("env") if isinstance(req.get("env"), dict) else {}
+                    _run_child(req["module"], list(req["argv"]), req["log"], answers, wake, {str(k): str(v) for k, v in env.items()})
                 children.add(pid)
                 answer({"spawned": req["name"], "pid": pid})
     finally:
@@ -270,10 +272,13 @@ class Launcher:
             self.gone = True
             self.cond.notify_all()
 
-    def spawn(self, name: str, module: str, argv: list[str], log: Path, timeout: float = 60.0) -> Launched:
-        """Fork ``module.main(argv)`` with its output appended to ``log``; raises :class:`LauncherGone`."""
+    def spawn(self, name: str, module: str, argv: list[str], log: Path, timeout: float = 60.0,
+              env: dict[str, str] | None = None) -> Launched:
+        """Fork ``module.main(argv)`` with its output appended to ``log`` and ``env`` added to its
+        environment (through the request pipe: a secret in ``env`` is in no argv); raises
+        :class:`LauncherGone`."""
         assert self.popen.stdin is not None
-        request = json.dumps({"name": name, "module": module, "argv": argv, "log": str(log)}) + "\n"
+        request = json.dumps({"name": name, "module": module, "argv": argv, "log": str(log), "env": env or {}}) + "\n"
         with self.cond:
             self.answers.pop(name, None)
         try:

@@ -16,14 +16,16 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import zenoh
+
 from licm_swarm.config import Scenario, scenario_to_dict
 
 # a role that refuses stays this long (token and seal up) before it exits, so that the roles it
 # refused can see it and say so too, instead of waiting for a peer that vanished
 LINGER_S = 2.0
 
-if TYPE_CHECKING:  # the sessions' types only: the seal itself is plain hashing
-    import zenoh
+if TYPE_CHECKING:
+    from licm_swarm.auth import Auth
 
 
 @dataclass(frozen=True)
@@ -70,12 +72,15 @@ def key(prefix: str, role: str) -> str:
     return f"{prefix}/scenario/{role}"
 
 
-def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Queryable:
-    """Answer seal queries for this role for as long as the returned queryable lives."""
+def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal, auth: Auth) -> zenoh.Queryable:
+    """Answer seal queries for this role for as long as the returned queryable lives; every answer
+    carries the run key's tag (an answer from outside the run does not verify)."""
     payload = seal.payload()
+    where = key(prefix, seal.role)
+    tag = auth.tag(where, payload)
 
     def answer(query: zenoh.Query) -> None:
-        query.reply(key(prefix, seal.role), payload)
+        query.reply(where, payload, attachment=tag)
 
     return session.declare_queryable(key(prefix, seal.role), answer)
 
@@ -84,13 +89,18 @@ def declare(session: zenoh.Session, prefix: str, seal: ScenarioSeal) -> zenoh.Qu
 ASK_EACH_UP_TO = 16
 
 
-def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], timeout: float = 5.0) -> list[str]:
+def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[str], auth: Auth, timeout: float = 5.0,
+          attacks: list[str] | None = None) -> list[str]:
     """Ask ``roles`` for their seals: one line per role that runs another scenario or did not answer
-    within ``timeout``.  A role whose token is up may not have its queryable known to the network
-    yet (the declarations travel on their own): roles that did not answer are asked again until
-    the timeout.  A few roles are asked on their own keys (the world checks agents as they come up:
-    a wildcard query each time would make every agent already up answer again, N^2 / 2 replies
-    over a start-up); many at once (``supervise``) with one wildcard query."""
+    within ``timeout``.  Every queryable that matches is asked (``QueryTarget.ALL``, no
+    consolidation), so a second answerer cannot hide the role's own answer: an answer without the
+    run key's tag, or a second authenticated answer for one role, is an attack - appended to
+    ``attacks`` (one line each), never a mismatch blamed on the role.  A role whose token is up
+    may not have its queryable known to the network yet (the declarations travel on their own):
+    roles that did not answer are asked again until the timeout.  A few roles are asked on their
+    own keys (the world checks agents as they come up: a wildcard query each time would make every
+    agent already up answer again, N^2 / 2 replies over a start-up); many at once
+    (``supervise``) with one wildcard query."""
     problems: dict[str, str] = {}
     pending = set(roles)
     deadline = time.monotonic() + timeout
@@ -100,20 +110,30 @@ def check(session: zenoh.Session, prefix: str, mine: ScenarioSeal, roles: list[s
             targets = [key(prefix, next(iter(pending))) if len(pending) == 1 else key(prefix, "*")]
         else:
             targets = [key(prefix, role) for role in sorted(pending)]
-        queries = [session.get(target, timeout=left) for target in targets]  # all in flight at once
+        queries = [session.get(target, timeout=left, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+                   for target in targets]  # all in flight at once
         for replies in queries:
+            answered: dict[str, list[ScenarioSeal]] = {}
             for reply in replies:
                 ok = getattr(reply, "ok", None)
                 if ok is None:
+                    continue
+                if not auth.sample_ok(ok):
+                    if attacks is not None and len(attacks) < 100:
+                        attacks.append(f"an answer on {str(ok.key_expr)[:200]} without the run key's tag (not from a role of the run)")
                     continue
                 seal = ScenarioSeal.parse(ok.payload.to_bytes())
                 # a reply must come from the key of the role it names (no one answers for another role)
                 if seal is None or seal.role not in pending or str(ok.key_expr) != key(prefix, seal.role):
                     continue
-                pending.discard(seal.role)
-                line = mine.mismatch(seal)
-                if line:
-                    problems[seal.role] = line
+                answered.setdefault(seal.role, []).append(seal)
+            for role, seals in answered.items():
+                if len(seals) > 1 and attacks is not None:
+                    attacks.append(f"{len(seals)} authenticated answers for {role} (a second process holds the run key)")
+                pending.discard(role)
+                lines = [mine.mismatch(s) for s in seals]
+                if all(lines):  # judged by the role's own answer when one of them agrees
+                    problems[role] = lines[0]  # type: ignore[assignment]  # all() said it is a str
         if not pending or time.monotonic() >= deadline:
             break
         time.sleep(0.05)

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 ENV_SECURE_DIR = "LICM_SECURE_DIR"
 MANIFEST = "manifest.json"
 ROLE_FILE = "role.json"
+RUN_KEY = "run.key"  # licm_swarm/auth.py KEY_FILE_NAME
 ROUTER = "router"
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", ROUTER, "world")  # compose's router / world service names
 DEFAULT_DAYS = 30
@@ -142,6 +143,8 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
     put(f"{ROUTER}/users", "".join(f"{r}:{passwords[r]}\n" for r in roles).encode(), secret=True)
     put(f"{ROUTER}/acl.json", (json.dumps(acl_rules(run_id, n), indent=1) + "\n").encode())
     put(f"{ROUTER}/{ROLE_FILE}", _role_json(ROUTER, run_id, n))
+    run_key = secrets.token_bytes(32).hex().encode() + b"\n"  # the run's MAC key (licm_swarm/auth.py), the same in every role's part
+    put(f"{ROUTER}/{RUN_KEY}", run_key, secret=True)
     for r in roles:
         _mkdir(directory / r)
         cert, key = leaf(r, server=False)
@@ -150,6 +153,7 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
         put(f"{r}/key.pem", key, secret=True)
         put(f"{r}/password", passwords[r].encode(), secret=True)
         put(f"{r}/{ROLE_FILE}", _role_json(r, run_id, n))
+        put(f"{r}/{RUN_KEY}", run_key, secret=True)
     manifest = {"run_id": run_id, "agents": n, "hosts": hosts, "roles": [ROUTER, *roles],
                 "not_after": end.isoformat(timespec="seconds")}
     put(MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
@@ -348,7 +352,7 @@ def permissions_problems(directory: Path) -> list[str]:
         mode = stat.S_IMODE(f.stat().st_mode)
         if f.is_dir() and mode & 0o077:
             out.append(f"{f}: directory mode {mode:o}")
-        elif f.name in ("key.pem", "password", "users") and mode & 0o077:
+        elif f.name in SECRET_FILES and mode & 0o077:
             out.append(f"{f}: mode {mode:o}")
     return out
 
@@ -374,7 +378,7 @@ def role_endpoints(ep: Endpoints, path: Path | str, role: str, run_id: str | Non
     return replace(ep, secure=str(creds.directory))
 
 
-SECRET_FILES = ("key.pem", "password", "users")
+SECRET_FILES = ("key.pem", "password", "users", RUN_KEY)
 
 
 def drop_secrets(directory: Path) -> None:

@@ -148,6 +148,7 @@ REJECT_REASONS = {
     "bad_seq": "world: a broadcast sequence number that went backwards or jumped more than the ticks allow",
     "old_tick": "a message for a tick already answered (agent) or recorded (supervisor)",
     "bad_delivery": "agent: a delivered row from itself, from an unknown sender or from the future",
+    "unauthenticated": "no valid tag of the run key (licm_swarm/auth.py): not sent by a role of the run",
 }
 
 

@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import launcher, seal, secure, wire
+from licm_swarm import auth, launcher, seal, secure, wire
 from licm_swarm.agent.node import asked_tuning
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
@@ -106,6 +106,7 @@ class UpOptions:
     secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
     secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
     view: Any = None  # up --view: a licm_swarm.view.live.LiveView, handed every tick's telemetry (never waited for)
+    key: bytes | None = field(default=None, repr=False)  # supervise: the run key from its key file (up makes one)
 
 
 @dataclass
@@ -116,7 +117,8 @@ class Watch:
     tokens: set[str] = field(default_factory=set)
 
 
-def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, grace: float = 1.0) -> None:
+def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, run_auth: auth.Auth,
+                  grace: float = 1.0) -> None:
     """Ask politely (ctl stop), then SIGTERM, then SIGKILL; returns when every child is reaped."""
     for c in children:
         if c.popen.poll() is None:
@@ -126,7 +128,7 @@ def stop_children(children: list[Child], session: zenoh.Session | None, keys: wi
                 pass
     if session is not None:
         try:
-            session.put(keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
+            auth.put(session, run_auth, keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
         except zenoh.ZError:
             pass
     stop_processes([c.popen for c in children], [(None, grace), (signal.SIGTERM, grace), (signal.SIGKILL, 5.0)])
@@ -141,6 +143,8 @@ class Supervisor:
         self.echo = echo
         self.run_id = options.run_id or secrets.token_hex(6)
         self.keys = wire.Keys(self.run_id)
+        # the run key: made here for the roles up starts (handed over through the launcher's pipe), or supervise's key file
+        self.auth = auth.Auth(options.key if options.key is not None else auth.new_key())
         self.run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
         self.form = Formation.from_scenario(scenario)
         self.children: list[Child] = []
@@ -165,14 +169,20 @@ class Supervisor:
         assert self.launcher is not None  # started by run() for every run that launches its roles
         log_path = log_dir / f"{name}.log"
         try:
-            return Child(name, self.launcher.spawn(name, module, args, log_path), log_path, agent_id)
+            assert self.auth.key is not None
+            return Child(name, self.launcher.spawn(name, module, args, log_path, env={auth.ENV_KEY: self.auth.key.hex()}), log_path,
+                         agent_id)
         except LauncherGone as exc:
             raise RunAborted(str(exc)) from None
 
     # -- callbacks (tiny: they only queue) ---------------------------------------------------------
     def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
-            self.watch.inbox.put((kind, sample.payload.to_bytes()))
+            payload = sample.payload.to_bytes()
+            if self.auth.verify(str(sample.key_expr), payload, sample.attachment):
+                self.watch.inbox.put((kind, payload))
+            else:  # not from a role of the run: counted by the main loop, never recorded
+                self.watch.inbox.put(("unauthenticated", b""))
 
         return callback
 
@@ -315,7 +325,12 @@ class Supervisor:
             self._wait_for_tokens()
             if attach:  # roles started elsewhere loaded their own scenario: the same as this one?
                 mine = seal.ScenarioSeal.of(self.scenario, "supervisor")
-                problems = seal.check(session, self.keys.prefix, mine, ["world", *(f"agent-{i}" for i in range(1, n + 1))])
+                attacks: list[str] = []
+                problems = seal.check(session, self.keys.prefix, mine, ["world", *(f"agent-{i}" for i in range(1, n + 1))], self.auth,
+                                      attacks=attacks)
+                for line in attacks:  # someone answered for a role: said and counted, never blamed on the role
+                    self.intake.rejects["unauthenticated"] += 1
+                    _err(f"licm-swarm supervise: seal query: {line}")
                 if problems:
                     raise ScenarioMismatch(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
             self._wait_for_observers(writer)
@@ -345,7 +360,7 @@ class Supervisor:
             for s in stopping_signals:
                 signal.signal(s, signal.SIG_IGN)  # a second signal must not lose the results
             self.faults.resume_all()
-            stop_children(self.children, session, self.keys)
+            stop_children(self.children, session, self.keys, self.auth)
             if self.launcher is not None:
                 self.launcher.close()
             if session is not None:
@@ -367,7 +382,7 @@ class Supervisor:
         n = self.form.n
         settle_heap()
         start = wire.encode(wire.CtlMsg(cmd="start"))
-        session.put(self.keys.ctl, start)
+        auth.put(session, self.auth, self.keys.ctl, start)
         last_start = time.monotonic()
         clock = self.scenario.clock
         progress = Progress(self.echo, n, self.options.progress,
@@ -386,10 +401,12 @@ class Supervisor:
                     writer.flush()  # no tick for 0.1 s (a frozen agent, the end): the pending batch goes to disk now
                     self._check_children()
                     if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
-                        session.put(self.keys.ctl, start)  # a start lost before the world listened
+                        auth.put(session, self.auth, self.keys.ctl, start)  # a start lost before the world listened
                         last_start = time.monotonic()
                     continue
-                if kind == "telemetry":
+                if kind == "unauthenticated":
+                    self.intake.rejects["unauthenticated"] += 1
+                elif kind == "telemetry":
                     ticks = self.intake.telemetry_message(payload)  # one or more ticks, in order
                     if ticks and self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
@@ -563,9 +580,11 @@ class Supervisor:
                                        f"on run id {self.run_id!r} (same --run-id and scenario on every role?)")
                 raise RunAborted(f"startup timed out after {self.options.startup_timeout:g} s; missing {missing}")
             try:
-                self.watch.inbox.get(timeout=0.05)
+                kind, _ = self.watch.inbox.get(timeout=0.05)
             except queue.Empty:
-                pass
+                continue
+            if kind == "unauthenticated":  # (the rest, before the start, is no tick of the run)
+                self.intake.rejects["unauthenticated"] += 1
 
 
 class Progress:

@@ -43,7 +43,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from licm_swarm import logs, seal, secure, wire
+from licm_swarm import auth, logs, seal, secure, wire
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.proc import GcPauses, become_supervised_child, settle_heap
 from licm_swarm.world.core import KEEP_TICKS, WorldCore
@@ -79,9 +79,10 @@ class Inbox:
 
     KEEP_ROUNDS = KEEP_TICKS  # as long as the world keeps what each rx carried (late receipts)
 
-    def __init__(self, keys: wire.Keys, n: int | None = None) -> None:
+    def __init__(self, keys: wire.Keys, n: int | None = None, run_auth: auth.Auth | None = None) -> None:
         self.keys = keys
         self.n = n
+        self.auth = run_auth  # None only where tests feed samples by hand
         self.cond = threading.Condition()
         self.round = _Round()
         # closed rounds: (kind, tick) -> (ids that answered in time, ids still missing); a late
@@ -121,11 +122,15 @@ class Inbox:
             if len(self.uplinks) < 2 * (self.n or 0):  # only the run's own keys: at most two per agent
                 self.uplinks[key] = parsed
         agent, kind = parsed
+        payload = sample.payload.to_bytes()
+        if self.auth is not None and not self.auth.verify(key, payload, sample.attachment):
+            self.reject("unauthenticated")  # not from a holder of the run key: it must not win the round
+            return
         try:
             if kind == "cmd":  # every tick: the hand-written decoder, equal to the model
-                msg = wire.decode_cmd(sample.payload.to_bytes(), agent_from_key=agent)
+                msg = wire.decode_cmd(payload, agent_from_key=agent)
             else:
-                msg = wire.decode(sample.payload.to_bytes(), wire.PoseMsg, agent_from_key=agent)
+                msg = wire.decode(payload, wire.PoseMsg, agent_from_key=agent)
         except wire.Reject as rej:
             self.reject(rej.reason)
             return
@@ -228,14 +233,17 @@ class World:
     """One run's world process: :class:`WorldCore` behind Zenoh; :meth:`run` blocks until the run
     ends and returns an exit code."""
 
-    def __init__(self, scenario: Scenario, run_id: str, endpoints: Endpoints, startup_timeout: float = 60.0) -> None:
+    def __init__(self, scenario: Scenario, run_id: str, endpoints: Endpoints, startup_timeout: float = 60.0,
+                 key: bytes | None = None) -> None:
         self.scenario = scenario
         self.keys = wire.Keys(run_id)
+        # the run key (licm_swarm/auth.py); without one (tests, benchmarks) a key of its own, which no other role holds
+        self.auth = auth.Auth(key if key is not None else auth.new_key())
         self.endpoints = endpoints
         self.startup_timeout = startup_timeout
         self.refused = False  # a peer runs another scenario: exit 2
         n = scenario.n
-        self.inbox = Inbox(self.keys, n)
+        self.inbox = Inbox(self.keys, n, self.auth)
         self.core = WorldCore(scenario, reject=self.inbox.reject, rejected=lambda: int(sum(self.inbox.rejects.values())),
                               status=self._status)
         self.form = self.core.form
@@ -265,6 +273,9 @@ class World:
 
     # -- callbacks (tiny) ------------------------------------------------------------------------
     def _on_ctl(self, sample: zenoh.Sample) -> None:
+        if not self.auth.sample_ok(sample):  # a stop or start from outside the run changes nothing
+            self.inbox.reject("unauthenticated")
+            return
         try:
             msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
         except wire.Reject as rej:
@@ -329,17 +340,22 @@ class World:
             declare(session.declare_subscriber(self.keys.all_agent_uplinks, self.inbox.offer))
             declare(session.declare_subscriber(self.keys.ctl, self._on_ctl))
             declare(session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_alive, history=True))
-            self.pub_state = [declare(session.declare_publisher(self.keys.state(i + 1))) for i in range(self.form.n)]
-            self.pub_rx = [declare(session.declare_publisher(self.keys.rx(i + 1))) for i in range(self.form.n)]
-            self.pub_tel = declare(session.declare_publisher(self.keys.telemetry))
-            self.pub_status = declare(session.declare_publisher(self.keys.status))
+            tagged = self._publisher
+            self.pub_state = [declare(tagged(session, self.keys.state(i + 1))) for i in range(self.form.n)]
+            self.pub_rx = [declare(tagged(session, self.keys.rx(i + 1))) for i in range(self.form.n)]
+            self.pub_tel = declare(tagged(session, self.keys.telemetry))
+            self.pub_status = declare(tagged(session, self.keys.status))
             self.session = session
             self.seal = seal.ScenarioSeal.of(self.scenario, "world")
-            declare(seal.declare(session, self.keys.prefix, self.seal))
+            declare(seal.declare(session, self.keys.prefix, self.seal, self.auth))
             # declared last: whoever sees the token also sees the subscribers above
             declare(session.liveliness().declare_token(self.keys.alive_world))
             code = self._run_ticks()
             return 2 if self.refused else code
+
+    def _publisher(self, session: zenoh.Session, key_expr: str) -> auth.Publisher:
+        """A publisher whose every message carries the run key's tag."""
+        return auth.Publisher(session.declare_publisher(key_expr), self.auth)
 
     def _status(self, kind: str, **fields: object) -> None:
         self.telemetry.flush()  # the ticks before the event first
@@ -354,7 +370,12 @@ class World:
             if new:
                 # every agent runs this world's scenario (roles started by hand load their own), checked as it comes up
                 checked.update(new)
-                problems = seal.check(self.session, self.keys.prefix, self.seal, [f"agent-{i}" for i in new])
+                attacks: list[str] = []
+                problems = seal.check(self.session, self.keys.prefix, self.seal, [f"agent-{i}" for i in new], self.auth,
+                                      attacks=attacks)
+                for line in attacks:  # someone answered for a role: counted and said, never blamed on the role
+                    self.inbox.reject("unauthenticated")
+                    log.warning("seal query: %s", line)
                 # an agent that went away meanwhile (stopped by another role's refusal) cannot be blamed
                 # for not answering: it is waited for again if it comes back
                 gone = {f"agent-{i}" for i in new if not self.core.alive[i - 1]}
@@ -493,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", action="append", default=[])
     parser.add_argument("--secure", type=Path, help="credentials directory of a secure run (licm_swarm/secure.py)")
     parser.add_argument("--startup-timeout", type=float, default=60.0)
+    parser.add_argument("--key-file", type=Path, help="the run key (licm_swarm/auth.py); a child of up gets it from the launcher")
     args = parser.parse_args(argv)
     logs.configure("world")
     become_supervised_child()
@@ -502,8 +524,8 @@ def main(argv: list[str] | None = None) -> int:
         ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))
         if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
             ep = secure.role_endpoints(ep, args.secure, "world", args.run_id, scenario.n)
-        world = World(scenario, args.run_id, ep, args.startup_timeout)
-    except (ConfigError, ValueError, secure.SecureError) as exc:
+        world = World(scenario, args.run_id, ep, args.startup_timeout, key=auth.load_key(args.key_file, ep.secure))
+    except (ConfigError, ValueError, secure.SecureError, auth.NoKey) as exc:
         log.error("%s", exc)
         return 2
     return world.run()
