@@ -210,6 +210,8 @@ class AgentNode:
         # Zenoh calls back from several threads: one brain at a time (its counters, its neighbour
         # table, the membership that prunes it)
         self.lock = threading.Lock()
+        self.token_up: set[int] = set()  # agents whose liveliness token is up
+        self.exited: set[int] = set()  # agents whose process the supervisor said has exited (ctl down)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -250,13 +252,22 @@ class AgentNode:
             return
         if msg.cmd == "stop":
             self.stop.set()
+        elif msg.cmd in ("down", "up") and msg.agent is not None:
+            # the supervisor's word on a process (it knows an exit from the OS): a token cannot mask it
+            with self.lock:
+                if (msg.cmd == "down") != (msg.agent in self.exited):
+                    (self.exited.add if msg.cmd == "down" else self.exited.discard)(msg.agent)
+                    if msg.agent in self.token_up:
+                        self.brain.on_membership(msg.agent, msg.cmd == "up")
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         agent = self.keys.parse_alive_agent(str(sample.key_expr), self.brain.form.n)
         up = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             if agent is not None:
-                self.brain.on_membership(agent, up)
+                (self.token_up.add if up else self.token_up.discard)(agent)
+                if agent not in self.exited:
+                    self.brain.on_membership(agent, up)
             elif up:  # a token of no agent of this run (0, N + 1, "x", ...): counted when it appears
                 self.brain.rejects["bad_key"] += 1
 
@@ -294,6 +305,7 @@ class AgentNode:
                     seen = self.keys.parse_alive_agent(str(reply.ok.key_expr), self.brain.form.n) if reply.ok is not None else None
                     if seen is not None:
                         with self.lock:
+                            self.token_up.add(seen)
                             self.brain.on_membership(seen, True)
             mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
             subs.append(seal.declare(session, self.keys.prefix, mine, self.auth))

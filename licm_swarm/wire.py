@@ -149,6 +149,7 @@ REJECT_REASONS = {
     "old_tick": "a message for a tick already answered (agent) or recorded (supervisor)",
     "bad_delivery": "agent: a delivered row from itself, from an unknown sender or from the future",
     "unauthenticated": "no valid tag of the run key (licm_swarm/auth.py): not sent by a role of the run",
+    "forged_token": "supervisor: a liveliness token under the key of an agent whose process it knows has exited",
 }
 
 
@@ -210,11 +211,13 @@ class CmdMsg(_Msg):
 
 
 class CtlMsg(_Msg):
-    """supervisor -> all: start or stop the run."""
+    """supervisor -> all: start or stop the run; ``down`` / ``up``: the process of agent ``agent``
+    exited (the supervisor knows it from the OS, whatever liveliness tokens say) / was restarted."""
 
     kind: Literal["ctl"] = "ctl"
-    cmd: Literal["start", "stop"]
+    cmd: Literal["start", "stop", "down", "up"]
     reason: str = Field("", max_length=200)
+    agent: AgentId | None = None
 
 
 class StatusMsg(BaseModel):
@@ -319,9 +322,9 @@ def encode_cmd(agent: int, k: int, u: tuple[float, float], srm: bool, trig: bool
     return encode_raw(cmd_map(agent, k, u, srm, trig, refused, rej, next_broadcast))
 
 
-def encode_ctl(cmd: Literal["start", "stop"], reason: str = "") -> bytes:
+def encode_ctl(cmd: Literal["start", "stop", "down", "up"], reason: str = "", agent: int | None = None) -> bytes:
     """:class:`CtlMsg`: supervisor -> all."""
-    return encode(CtlMsg(cmd=cmd, reason=reason))
+    return encode(CtlMsg(cmd=cmd, reason=reason, agent=agent))
 
 
 def encode_status(kind: str, **fields: Any) -> bytes:

@@ -21,7 +21,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 import zenoh
@@ -152,6 +152,10 @@ class Supervisor:
         self.watch = Watch()
         self.intake = Intake(self.keys, self.form.n, scenario.stop.k_max, scenario.faults)  # checks and counts what comes in
         self.last_telemetry: Telemetry | None = None
+        self._tel_times: tuple[float, float, int, int] | None = None  # (first, last) arrival, (first, last) tick
+        self._session: zenoh.Session | None = None
+        self._exited: dict[int, float] = {}  # agent -> when the OS said its process ended (until a restart)
+        self._forged: set[int] = set()  # agents whose exited process still had a token: reported once
         self.first_tick_s: float | None = None
         self.command_first_tick_s: float | None = None  # the same, from the start of this process
         self.hub = ""
@@ -218,6 +222,35 @@ class Supervisor:
         self.children.append(child)
         self.agents[agent] = child
         self._write_processes()
+        self._exited.pop(agent, None)
+        self._ctl("up", agent)  # membership follows its token again
+
+    def _ctl(self, cmd: Literal["down", "up"], agent: int) -> None:
+        if self._session is not None:
+            try:
+                auth.put(self._session, self.auth, self.keys.ctl, wire.encode_ctl(cmd, agent=agent))
+            except zenoh.ZError:
+                pass
+
+    def _os_exits(self) -> None:
+        """Agents whose process ended, as the OS says (the launcher reaps them): an ``agent_down``
+        by ``os`` and a ``ctl down`` to the world and the agents, whatever liveliness tokens say;
+        a token that stays up (or comes up) under the key of an exited agent is a forged one."""
+        now = time.monotonic()
+        for a, child in self.agents.items():
+            if a not in self._exited and child.popen.poll() is not None:
+                self._exited[a] = now
+                self._detected("agent_down", "os", {"agent": a, "wall": time.time()})
+                self._ctl("down", a)
+        for a, since in self._exited.items():
+            if a not in self._forged and now - since > 1.0 and self.keys.alive_agent(a) in self.watch.tokens:
+                self._forged_token(a)
+
+    def _forged_token(self, agent: int) -> None:
+        self._forged.add(agent)
+        self.intake.rejects["forged_token"] += 1
+        self._log("forged_token", self.writer.last_tick or 0 if self.writer is not None else 0, agent=agent, by="supervisor",
+                  key=self.keys.alive_agent(agent))
 
     # -- the run -----------------------------------------------------------------------------------
     def _open_network(self) -> tuple[zenoh.Session, Endpoints]:
@@ -389,12 +422,15 @@ class Supervisor:
                             every_ticks=max(1, round(2.0 * clock.rate_hz)) if clock.mode == "realtime" else 100)
         final_tick, reason, status = None, "unknown", {}
         world_gone_at = None
+        self._session = session
         up_now = set(self.watch.tokens)  # the tokens up as the run starts (the callbacks keep watch.tokens)
         try:
             while True:
                 if world_gone_at is not None and time.monotonic() - world_gone_at > 2.0:
                     raise RunAborted("the world's liveliness token went away")
                 self.faults.poll(writer.last_tick)
+                if self.agents:
+                    self._os_exits()
                 try:
                     kind, payload = self.watch.inbox.get(timeout=0.1)
                 except queue.Empty:
@@ -411,6 +447,10 @@ class Supervisor:
                     if ticks and self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
                         self.command_first_tick_s = process_age_s()
+                    if ticks:
+                        now = time.monotonic()
+                        first = self._tel_times or (now, now, ticks[0].record.tick, 0)
+                        self._tel_times = (first[0], now, first[2], ticks[-1].record.tick)
                     for tel in ticks:
                         writer.record(tel.record)
                         links.add(tel)
@@ -421,7 +461,9 @@ class Supervisor:
                             writer.event("late", tel.record.tick, agent=a)
                         progress.update(tel, self.form, links)
                         if self.faults.pending:  # (nothing to do without process faults)
+                            # the leader's index from authenticated telemetry: only the world's own frames get here
                             self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
+                            self._os_exits()
                     if final_tick is not None and ticks and ticks[-1].record.tick >= final_tick:
                         break
                 elif kind == "status":
@@ -452,6 +494,8 @@ class Supervisor:
                         continue
                     (up_now.add if event["up"] else up_now.discard)(event["key"])
                     agent = self.intake.token(event["key"], event["up"])
+                    if agent is not None and event["up"] and agent in self._exited and agent not in self._forged:
+                        self._forged_token(agent)  # its process is gone (the OS says so): this token is someone else's
                     if agent is not None:
                         self._detected("agent_up" if event["up"] else "agent_down", "supervisor", {"agent": agent, "wall": event["wall"]})
                     elif event["key"] == self.keys.alive_world and not event["up"] and world_gone_at is None:
@@ -477,6 +521,37 @@ class Supervisor:
             assert self.writer is not None  # detections come in while the run is recorded
             tick = self.writer.last_tick or 0
         self._log(kind, tick, **fields)
+
+    def _verdict(self, reason: str, status: dict) -> Callable[[dict[str, Any]], tuple[bool, str, list[dict[str, Any]]]]:
+        """The report's verdict, derived from the record and cross-checked with the world's
+        authenticated end of run (``status``): a claim the record does not bear out is a
+        ``disagreement`` event, and the record's reading is written."""
+
+        def check(derived: dict[str, Any]) -> tuple[bool, str, list[dict[str, Any]]]:
+            notes: list[dict[str, Any]] = []
+            verdict = reason
+            last, k_max = derived.get("ticks", 0), self.scenario.stop.k_max
+            if reason == "arrived" and not derived.get("arrived"):
+                notes.append({"field": "reason", "world": reason, "record": "not arrived at its last tick", "tick": last})
+                verdict = "k_max" if last >= k_max else "unconfirmed: the world said arrived"
+            elif reason == "k_max" and last < k_max:
+                notes.append({"field": "reason", "world": reason, "record": f"last tick {last} < k_max {k_max}"})
+                verdict = "unconfirmed: the world said k_max"
+            said = status.get("ticks")
+            if isinstance(said, int) and said != last:
+                notes.append({"field": "ticks", "world": said, "record": last})
+            tel = self.last_telemetry
+            if tel is not None:
+                for field_, total, seen in (("world_rejects", _count(status.get("world_rejects")), tel.world_rejects),
+                                            ("agent_rejects", sum(_count(v) for v in (status.get("agent_rejects") or {}).values())
+                                             if isinstance(status.get("agent_rejects"), dict) else 0, tel.agent_rejects)):
+                    if status and total < seen:  # counters only grow: the end of run cannot hold fewer than a tick before it
+                        notes.append({"field": field_, "world": total, "record": f"{seen} in the telemetry of tick {tel.record.tick}"})
+            for note in notes:
+                _err(f"licm-swarm: disagreement: {note['field']}: the world said {note['world']!r}, the record {note['record']!r}")
+            return is_complete(verdict), verdict, notes
+
+        return check
 
     def _finish(self, writer: RunWriter, links: LinkStats, reason: str, status: dict) -> int:
         n = self.form.n
@@ -513,7 +588,14 @@ class Supervisor:
         }
         if self.options.secure or (self.options.attach is not None and self.options.attach.secure):
             extra["secure"] = True  # (only then: the metrics of a plain run are as they were)
-        metrics = writer.close(complete, reason, extra)
+        rate, seen_rate = status.get("ticks_per_s"), self._seen_rate()
+        if seen_rate is not None:
+            extra["supervisor_ticks_per_s"] = seen_rate  # what the record's arrival times say, beside the world's own figure
+            if isinstance(rate, (int, float)) and rate > 3 * seen_rate + 50:
+                writer.event("disagreement", writer.last_tick or 0, field="ticks_per_s", world=rate, record=seen_rate)
+                world_block: dict[str, Any] = extra["world"]  # type: ignore[assignment]  # the dict built above
+                world_block["ticks_per_s"] = seen_rate
+        metrics = writer.close(complete, reason, extra, check=self._verdict(reason, status))
         if complete and self.options.plots:
             from licm_swarm.supervisor import plots
 
@@ -523,6 +605,13 @@ class Supervisor:
             self.echo(f"not arrived: {reason}")
         self.echo(f"run directory: {self.run_dir}")
         return exit_code(metrics)
+
+    def _seen_rate(self) -> float | None:
+        """Ticks per second as the supervisor received them (first to last telemetry), or None for a run too short to say."""
+        span = self._tel_times
+        if span is None or span[1] - span[0] < 0.05 or span[3] <= span[2]:
+            return None
+        return round((span[3] - span[2]) / (span[1] - span[0]), 1)
 
     def _write_processes(self) -> None:
         data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub, "topology": self.topology,
@@ -673,6 +762,11 @@ def _bind_free_port(endpoint: str) -> str:
     if proto in ("tcp", "udp", "tls") and port == "0" and host:
         return f"{proto}/{host}:{free_port(host.strip('[]'))}" + (sep + tail if sep else "")
     return endpoint
+
+
+def _count(value: Any) -> int:
+    """The total of a reject-count map from the network (0 for anything malformed)."""
+    return sum(counts_by_reason(value).values())
 
 
 def _err(line: str) -> None:

@@ -28,7 +28,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
@@ -483,21 +483,31 @@ class RunWriter:
             "wall_time_s": round(time.time() - self._t0, 3),
         }
 
-    def close(self, complete: bool, reason: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Write the pending ticks, trajectory.npz and the final metrics.json; safe to call once, also after errors."""
+    def close(self, complete: bool, reason: str, extra: dict[str, Any] | None = None,
+              check: Callable[[dict[str, Any]], tuple[bool, str, list[dict[str, Any]]]] | None = None) -> dict[str, Any]:
+        """Write the pending ticks, trajectory.npz and the final metrics.json; safe to call once, also after errors.
+
+        ``check`` (the emulator's): given the metrics derived from the record, the verdict
+        (complete, reason) to write and the disagreements found, each logged as an event."""
         if self.closed:
             raise RuntimeError("run writer already closed")
         self.closed = True
         self.flush()  # the pending batch first: the end event comes after its ticks' events
+        written = self._written()  # the spill read back once, for both
+        derived = self.metrics(complete, reason, written)
+        if check is not None:
+            complete, reason, notes = check(derived)
+            derived.update(complete=complete, reason=reason)
+            for note in notes:
+                self.event("disagreement", self._last_tick if self._last_tick is not None else 0, **note)
         self.event("end", self._last_tick if self._last_tick is not None else 0, reason=reason, complete=complete)
         self.flush()
         self._csv_file.close()
         self._events.close()
-        written = self._written()  # the spill read back once, for both
         arrays: dict[str, Any] = self.arrays(written)
         np.savez_compressed(self.dir / "trajectory.npz", **arrays)
         del arrays
-        metrics = {**self.metrics(complete, reason, written), **(extra or {})}
+        metrics = {**derived, **(extra or {})}
         del written
         self._spill.close()
         _write_json(self.dir / "metrics.json", metrics)

@@ -251,6 +251,8 @@ class World:
         self.stop_requested = threading.Event()
         self.stop_reason = ""
         self._alive_lock = threading.Lock()
+        self.token_up: set[int] = set()  # agents whose liveliness token is up
+        self.exited: set[int] = set()  # agents whose process the supervisor said has exited (ctl down)
         self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
         # the publishers, declared by run() (tests and the benchmark put their own in)
         self.pub_state: list[Any] = []
@@ -281,7 +283,12 @@ class World:
         except wire.Reject as rej:
             self.inbox.reject(rej.reason)
             return
-        if msg.cmd == "start":
+        if msg.cmd in ("down", "up"):
+            if msg.agent is not None and msg.agent <= self.form.n:
+                self._process(msg.agent, msg.cmd == "up")
+            else:
+                self.inbox.reject("bad_id")
+        elif msg.cmd == "start":
             self.started.set()
         elif msg.cmd == "stop":
             self.stop_reason = msg.reason or "stopped by supervisor"
@@ -298,6 +305,24 @@ class World:
                 self.inbox.reject("bad_key")
             return
         with self._alive_lock:
+            (self.token_up.add if up else self.token_up.discard)(agent)
+            if agent in self.exited:  # the supervisor knows the process is gone: a token cannot bring it back
+                return
+            self.membership.append(self.core.set_alive(agent, up))
+        with self.inbox.cond:
+            (self.inbox.dead.discard if up else self.inbox.dead.add)(agent)
+            self.inbox.cond.notify_all()
+
+    def _process(self, agent: int, up: bool) -> None:
+        """The supervisor's authenticated word on agent ``agent``'s process (``ctl down`` / ``up``):
+        an exited process is dead whatever tokens stay under its key; membership then follows its
+        token again once it is restarted."""
+        with self._alive_lock:
+            if up == (agent not in self.exited):
+                return
+            (self.exited.discard if up else self.exited.add)(agent)
+            if agent not in self.token_up:
+                return  # its token is already gone (or not yet back): nothing changes now
             self.membership.append(self.core.set_alive(agent, up))
         with self.inbox.cond:
             (self.inbox.dead.discard if up else self.inbox.dead.add)(agent)

@@ -29,7 +29,7 @@ STORE = Path(__file__).with_name("digests.json")
 EVENT_VOLATILE = {"wall", "seconds", "world_pid", "agent_pids", "hub", "latency_ms"}
 # metrics fields that depend on the wall clock or the OS
 METRICS_VOLATILE = {"wall_time_s", "run_id", "processes", "exit_codes", "up_to_first_tick_s", "command_to_first_tick_s", "detections",
-                    "detection_latency_ms_max"}
+                    "detection_latency_ms_max", "supervisor_ticks_per_s"}
 # of metrics["world"], only what the run's logic decides (the rest is timing)
 WORLD_KEPT = {"overruns", "late_cmds", "late_answers", "clipped", "real_time_factor"}
 

@@ -78,7 +78,7 @@ def test_killed_follower_is_gone_detected_and_the_rest_arrive(start, tmp_path):
     assert m["collisions"] == 0 and m["min_agent_separation"] >= 0.2  # the dead body counts
     assert m["formation_error_max"] <= 0.1
     lat = {d["by"]: d["latency_ms"] for d in m["detections"] if d["agent"] == 2}
-    assert set(lat) == {"world", "supervisor"} and max(lat.values()) <= 100.0, lat
+    assert set(lat) == {"world", "supervisor", "os"} and max(lat.values()) <= 100.0, lat  # os: the exit the launcher reaped
     q = trajectory(out)
     noticed = [e["tick"] for e in events(out, "agent_down") if e["by"] == "world" and e["agent"] == 2]
     assert noticed and noticed[0] <= crashed[0]["tick"] + 3

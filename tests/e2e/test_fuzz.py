@@ -10,15 +10,14 @@ the run, ticks long gone, duplicates of answered ticks, a restarted agent's old 
 numbers, ``ctl`` messages, statuses of things that did not happen) and near-valid ones (a field
 replaced by an odd value, dropped, added; garbage; oversized; another kind's message).
 
-Every message's fate is predicted when it is sent (the same decoders the processes run, and the
-run's tick rules), per receiving process; the test then checks that no process died, the run
-completed, agents 3 and 4 (never impersonated with a plausible message) applied exactly the
-commands they sent, and every process's ``rejected`` counters equal the predictions by reason.
-Agent 2 is the *targeted* agent: it also gets well-formed forgeries for ticks around the current
-one (commands on its key, rx messages for it), whose fate depends on the race with the real
-message; for those the counters are bounded instead (forgeries of plausible messages are not
-detectable without authentication - docs/protocol.md).  A valid ``ctl stop`` is never sent: it
-would end the run, as the supervisor's own does.
+Every message's fate is predicted when it is sent, per receiving process: the client holds no
+run key (licm_swarm/auth.py), so every message on one of the run's keys is dropped as
+``unauthenticated`` by every process that receives it, before it is decoded - the forgeries of
+plausible messages for the tick in progress (on agent 2, the *targeted* agent: commands on its
+key, rx messages for it) and ``ctl stop`` included; a message on a key that is no key of
+the run is ``bad_key``.  The test then checks that no process died, the run completed, agents 3
+and 4 applied exactly the commands they sent, and every process's ``rejected`` counters equal
+the predictions by reason, exactly.
 
 ``LICM_FUZZ_SOAK=1`` (or ``LICM_FUZZ_MESSAGES=N``) runs a longer variant by hand.
 """
@@ -32,7 +31,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -42,7 +41,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from licm_swarm import wire
-from licm_swarm.supervisor.monitor import _layout, decode_telemetry_message
+from licm_swarm.supervisor.monitor import _layout
 from licm_swarm.world import physics
 from licm_swarm.zsession import Endpoints, open_session
 from tests.e2e.conftest import read_json, wait_for
@@ -57,12 +56,6 @@ LOSS = (100, 300)  # the run's loss window: fault 0 of the schedule (fault 1 is 
 ODD_CHUNKS = ["0", "5", "6", "-1", "007", "x", "1e3", "99999999999", "1.0", "२", "4x", "cmd"]
 TICK_FIELDS = {"cmd": "k", "pose": "k", "rx": "k", "state": "k", "telemetry": "k", "done": "ticks",
                "agent_up": "tick", "agent_down": "tick", "fault_start": "tick", "fault_end": "tick"}
-WORLD_TICK_REASONS = {"wrong_tick", "duplicate", "not_expected", "bad_seq"}
-AGENT_TICK_REASONS = {"wrong_tick", "old_tick", "bad_delivery"}
-# how far one racing message can move a process's tick counters: the world - the forgery, the real
-# answer it displaces, its broadcast; the targeted agent - a forged rx up to 30 ticks ahead makes
-# the real ones up to it old, and its rows may be bad deliveries
-RACE_FACTOR = {"world": 3, "agent2": 40}
 
 # -- strategies from the wire models ------------------------------------------------------------
 
@@ -262,10 +255,6 @@ def generate(clock: str, count: int) -> list[Shot]:
 
 # -- fates -----------------------------------------------------------------------------------------
 
-class Amb(Exception):
-    """The message's fate depends on a race: it goes to the targeted agent, or is re-aimed."""
-
-
 @dataclass
 class RunView:
     """What the test knows of the run while it floods (updated from the telemetry)."""
@@ -277,81 +266,11 @@ class RunView:
     done: bool = False
 
 
-def reason_of(fn: Callable[..., Any]) -> str | None:
-    try:
-        fn()
-    except wire.Reject as rej:
-        return rej.reason
-    return None
-
-
-def tick_fate(shot: Shot, k: int, view: RunView) -> dict[str, str | None]:
-    """The fate of a message that decodes, from its tick and the run (raises Amb when it races)."""
-    t, K, lockstep = view.tick, view.k_max, view.clock == "lockstep"
-    # t is the tick the test has seen, the world may be further: the world keeps 256 rounds
-    recent = t - 100 <= k <= t - 10
-    if shot.route == "up":
-        a = shot.agent
-        if shot.kind == "pose":
-            if k != 0:
-                return {"world": "wrong_tick"}
-            if lockstep:
-                return {"world": "duplicate"}
-            raise Amb
-        if k >= K or k < t - 300:
-            return {"world": "wrong_tick"}
-        if a == DEAD and recent and view.dead_since is not None and k > view.dead_since:
-            return {"world": "not_expected"}
-        if a in CLEAN and recent and lockstep:
-            return {"world": "duplicate"}
-        raise Amb
-    if shot.route == "down":
-        who = f"agent{shot.agent}"
-        if shot.kind == "state":
-            return {who: "wrong_tick" if k != 0 else "old_tick"}
-        if k >= K:
-            return {who: "wrong_tick"}
-        if k <= t - 10:
-            return {who: "old_tick"}
-        raise Amb
-    if shot.route == "telemetry":
-        if k > K:
-            return {"supervisor": "wrong_tick"}
-        if k <= t - 10:
-            return {"supervisor": "old_tick"}
-        raise Amb
-    raise AssertionError(shot.route)
-
-
-def status_fate(data: dict, view: RunView) -> dict[str, str | None]:
-    kind = data["kind"]
-    if kind == "done":
-        ticks = data.get("ticks", 0)  # the model's default: a done without ticks says 0
-        if ticks > view.k_max:
-            return {"supervisor": "wrong_tick"}
-        if ticks < view.tick - 10:
-            return {"supervisor": "old_tick"}
-        raise Amb
-    if kind == "error":
-        return {"supervisor": "wrong_tick"}
-    if kind in ("agent_up", "agent_down"):
-        if type(data.get("agent")) is not int or not 1 <= data["agent"] <= N:
-            return {"supervisor": "bad_id"}
-        if type(data.get("tick")) is not int or not -1 <= data["tick"] <= view.k_max:
-            return {"supervisor": "wrong_tick"}
-        raise Amb  # a plausible membership event: would be logged (not detectable)
-    if kind in ("fault_start", "fault_end"):
-        index, tick = data.get("index"), data.get("tick")
-        if type(index) is not int or index != 0:
-            return {"supervisor": "bad_id"}
-        if tick != (LOSS[0] if kind == "fault_start" else LOSS[1]):
-            return {"supervisor": "wrong_tick"}
-        raise Amb
-    return {"supervisor": None}  # waiting, running: taken, and nothing follows
-
-
 def fate(shot: Shot, payload: bytes, view: RunView) -> dict[str, str | None]:
-    """Per receiving process: the reason it rejects the payload, or None; raises Amb on a race."""
+    """Per receiving process: the reason it rejects the payload, or None.  A message of this
+    client carries no tag of the run key (licm_swarm/auth.py): every receiver drops it as
+    ``unauthenticated`` before decoding it, whatever it holds - a forgery for the tick in
+    progress has no race left to win, so every fate is exact."""
     live = [f"agent{a}" for a in (2, 3, 4)]
     if shot.route == "nobody":
         return {}
@@ -360,32 +279,13 @@ def fate(shot: Shot, payload: bytes, view: RunView) -> dict[str, str | None]:
     if shot.route == "down_badkey":
         return {f"agent{shot.agent}": "bad_key"}
     if shot.route == "ctl":
-        r = reason_of(lambda: wire.decode(payload, wire.CtlMsg))
-        return {p: r for p in ["world", *live]}
+        return {p: "unauthenticated" for p in ["world", *live]}
     if shot.route == "up":
-        dec = ((lambda: wire.decode_cmd(payload, shot.agent)) if shot.kind == "cmd"
-               else (lambda: wire.decode(payload, wire.PoseMsg, shot.agent)))
-        r = reason_of(dec)
-        return {"world": r} if r else tick_fate(shot, dec().k, view)
+        return {"world": "unauthenticated"}
     if shot.route == "down":
-        dec = ((lambda: wire.decode_rx(payload, shot.agent)) if shot.kind == "rx"
-               else (lambda: wire.decode(payload, wire.StateMsg, shot.agent)))
-        r = reason_of(dec)
-        return {f"agent{shot.agent}": r} if r else tick_fate(shot, dec().k, view)
-    if shot.route == "telemetry":
-        try:
-            frames = decode_telemetry_message(payload, N)
-        except wire.Reject as rej:
-            return {"supervisor": rej.reason}
-        bad = [f.reason for f in frames if isinstance(f, wire.Reject)]
-        if bad:  # every tick of the message refused on its own (forged messages are never part valid)
-            assert len(bad) == len(frames), frames
-            return {"supervisor": bad}
-        (tel,) = frames
-        return tick_fate(shot, tel.record.tick, view)
-    if shot.route == "status":
-        r = reason_of(lambda: wire.decode(payload, wire.StatusMsg))
-        return {"supervisor": r} if r else status_fate(wire.unpack(payload), view)
+        return {f"agent{shot.agent}": "unauthenticated"}
+    if shot.route in ("telemetry", "status"):
+        return {"supervisor": "unauthenticated"}
     raise AssertionError(shot.route)
 
 
@@ -405,17 +305,6 @@ def aim(shot: Shot, view: RunView) -> dict | None:
             "now": t - 2 + shot.tick_off % 30,
             "next": t + 1 + shot.tick_off % 2,
         }[shot.tick_cat]
-    return data
-
-
-def reaim(data: dict, view: RunView) -> dict:
-    """A racing message for an agent that is not the target: moved past the end of the run."""
-    data = dict(data)
-    for name in ("k", "ticks", "tick"):
-        if name in data and type(data[name]) is int:
-            data[name] = view.k_max + 1 + abs(hash(name)) % 1000
-    if data.get("kind") in ("agent_up", "agent_down"):
-        data["agent"] = N + 1
     return data
 
 
@@ -485,7 +374,6 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
         sent_cmds[parsed[0]].setdefault(msg.k, msg.u)
 
     expected: dict[str, Counter] = {p: Counter() for p in ["world", "supervisor", *[f"agent{a}" for a in range(1, N + 1)]]}
-    racing = Counter()  # process -> messages whose fate is a race (the targeted agent)
     sent = 0
     tokens = []
     token_keys = [f"{prefix}/alive/agent/{c}" for c in ODD_CHUNKS if c not in ("cmd",)] + [
@@ -506,20 +394,9 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
                 shot = shots_[sent]
                 sent += 1
                 data = aim(shot, view)
-                if shot.route == "ctl" and data is not None and data.get("cmd") == "stop":
-                    data["cmd"] = "start"  # a valid stop ends the run, as the supervisor's does (not detectable)
+                # a valid ctl stop included: without the run key it ends nothing
                 payload = shot.raw if data is None else pack(shot, data)
-                try:
-                    fates = fate(shot, payload, view)
-                except Amb:
-                    if shot.agent == TARGETED and shot.route in ("up", "down"):
-                        fates = {}
-                        racing["world"] += 1  # a forged answer, or the answer the agent gives to a forged rx
-                        if shot.route == "down":
-                            racing["agent2"] += 1
-                    else:
-                        payload = pack(shot, reaim(data, view))
-                        fates = fate(shot, payload, view)
+                fates = fate(shot, payload, view)
                 for process, reason in fates.items():
                     for r in reason if isinstance(reason, list) else [reason]:
                         if r is not None:
@@ -560,16 +437,9 @@ def fuzz_run(start, tmp_path, clock: str, shots_: list[Shot]) -> None:
     rej = m["rejected"]
     observed = {"world": Counter(rej["world"]), "supervisor": Counter(rej["supervisor"]),
                 **{f"agent{a}": Counter(rej["agents"][str(a)]) for a in range(1, N + 1)}}
-    for p in ("supervisor", "agent1", "agent3", "agent4"):
+    # exactly, for every process: the targeted agent too (no forgery of this client races a real message)
+    for p in expected:
         assert observed[p] == expected[p], (p, observed[p], expected[p])
-    for p, tick_reasons in (("world", WORLD_TICK_REASONS), ("agent2", AGENT_TICK_REASONS)):
-        exact = {r: c for r, c in expected[p].items() if r not in tick_reasons}
-        assert {r: c for r, c in observed[p].items() if r not in tick_reasons} == exact, (p, observed[p], expected[p])
-        excess = 0
-        for r in tick_reasons:
-            assert observed[p][r] >= expected[p][r], (p, r, observed[p], expected[p])
-            excess += observed[p][r] - expected[p][r]
-        assert excess <= RACE_FACTOR[p] * racing[p], (p, excess, racing[p], observed[p], expected[p])
     assert sum(sum(c.values()) for c in expected.values()) > 0.5 * sent
 
     # the untargeted agents applied exactly their own commands (saturated), tick by tick

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from licm_swarm import wire
+from licm_swarm import auth, wire
 from licm_swarm.launcher import Launcher
 from licm_swarm.proc import kill_process_group, pid_alive, wait_gone
 from licm_swarm.scenarios import resolve
@@ -50,6 +50,7 @@ def test_forked_agents_open_sessions_while_the_launcher_stays_single_threaded(la
     port = free_port()
     run_id = "launchertest"
     keys = wire.Keys(run_id)
+    key = auth.new_key()
     seen: set[str] = set()
     with open_session(Endpoints("peer", listen=(f"tcp/127.0.0.1:{port}",))) as session:
         sub = session.liveliness().declare_subscriber(keys.alive_agents, lambda s: seen.add(str(s.key_expr)), history=True)
@@ -57,7 +58,8 @@ def test_forked_agents_open_sessions_while_the_launcher_stays_single_threaded(la
         for a in (1, 2):
             argv = ["--scenario", str(scenario), "--run-id", run_id, "--id", str(a), "--mode", "peer",
                     "--connect", f"tcp/127.0.0.1:{port}", "--listen", "tcp/127.0.0.1:0"]
-            children.append(launcher.spawn(f"agent-{a}", "licm_swarm.agent.node", argv, tmp_path / f"agent-{a}.log"))
+            children.append(launcher.spawn(f"agent-{a}", "licm_swarm.agent.node", argv, tmp_path / f"agent-{a}.log",
+                                           env={auth.ENV_KEY: key.hex()}))  # the run key, as up hands it over
             # the first child's session is up before the second fork: the launcher still has one thread
             assert wait_for(lambda a=a: keys.alive_agent(a) in seen, 20), (tmp_path / f"agent-{a}.log").read_text()
             assert _threads(launcher.popen.pid) == 1
@@ -73,6 +75,10 @@ def test_forked_agents_open_sessions_while_the_launcher_stays_single_threaded(la
         assert os.sched_getscheduler(launcher.popen.pid) == os.SCHED_OTHER  # the launcher itself is not changed
         children[0].send_signal(signal.SIGTERM)
         assert children[0].wait(10) == 0  # the agent's own SIGTERM handling: a clean stop, reaped by the launcher
+        # the key came through the request pipe: in no argv, and the role cleared it from its environment
+        for c in children[1:]:
+            assert key.hex().encode() not in open(f"/proc/{c.pid}/cmdline", "rb").read()
+            assert key.hex().encode() not in open(f"/proc/{c.pid}/environ", "rb").read()
         sub.undeclare()
     # closing the launcher stops the child still running
     launcher.close()

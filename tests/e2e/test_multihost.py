@@ -184,7 +184,13 @@ def run_across(lan: Lan, shape: str, out: Path, kill_agent: int | None = None, k
         from licm_swarm import secure
 
         secure.init(secure_dir, run_id, n, hosts=[lan.addr[world_ns]])
-        common += ["--secure", str(secure_dir)]
+        common += ["--secure", str(secure_dir)]  # each role's part holds the run key too (run.key)
+    else:  # roles started by hand share one run key file (licm-swarm key FILE)
+        from licm_swarm import auth
+
+        key_file = out.parent / f"{out.name}.key"
+        auth.write_key_file(key_file)
+        common += ["--key-file", str(key_file)]
     t0 = time.monotonic()
     world = lan.start(world_ns, "world", ["world", *common, "--mode", "router", "--listen", f"{proto}/0.0.0.0:{PORT}"])
     where = {i: agent_hosts[(i - 1) % len(agent_hosts)] for i in range(1, n + 1)}

@@ -20,7 +20,7 @@ pytest.importorskip("mcap")
 
 # metrics fields that depend on the wall clock or the OS, not on what the run computed
 VOLATILE = {"wall_time_s", "run_id", "processes", "exit_codes", "up_to_first_tick_s", "command_to_first_tick_s", "detections",
-            "detection_latency_ms_max", "world"}
+            "detection_latency_ms_max", "world", "supervisor_ticks_per_s"}
 
 
 def cli(args: list[str], cwd: Path, timeout: float = 180) -> subprocess.CompletedProcess:
