@@ -46,6 +46,8 @@ TOPOLOGIES = ("auto", "peer", "router")
 # 166-199 vs 173-182, 1.3 vs 0.9 s; N = 48: 86-91 vs 81-84, 3.7 vs 1.5-1.9 s; N = 64: 52-90 vs
 # 62-115, 5.8 vs 1.2-1.6 s; N = 100: the mesh (N^2 / 2 connections) aborts in start-up
 ROUTER_FROM = 48
+# an exited agent's own token goes with its session's link; one still up after this long is someone else's
+TOKEN_GRACE_S = 0.3
 
 
 def choose_topology(topology: str, n: int) -> str:
@@ -243,7 +245,18 @@ class Supervisor:
                 self._detected("agent_down", "os", {"agent": a, "wall": time.time()})
                 self._ctl("down", a)
         for a, since in self._exited.items():
-            if a not in self._forged and now - since > 1.0 and self.keys.alive_agent(a) in self.watch.tokens:
+            if a not in self._forged and now - since > TOKEN_GRACE_S and self.keys.alive_agent(a) in self.watch.tokens:
+                self._forged_token(a)
+
+    def _last_token_check(self) -> None:
+        """At the end of the run: a token still up under the key of an agent that exited, once the
+        grace its own token needed to go has passed, is a forged one (a short run ends sooner)."""
+        end = time.monotonic() + TOKEN_GRACE_S
+        while time.monotonic() < end and any(self.keys.alive_agent(a) in self.watch.tokens for a in self._exited if a not in self._forged):
+            time.sleep(0.02)
+        self._os_exits()
+        for a in self._exited:
+            if a not in self._forged and self.keys.alive_agent(a) in self.watch.tokens:
                 self._forged_token(a)
 
     def _forged_token(self, agent: int) -> None:
@@ -373,6 +386,8 @@ class Supervisor:
                 self.echo(f"licm-swarm supervise: the world and {n} agents are up; starting the run, recording to {self.run_dir}")
             writer.event("all_up", 0, seconds=round(time.monotonic() - t_up, 3))
             reason, status = self._record(session, writer, links, t_up)
+            if self.agents:
+                self._last_token_check()
         except Interrupted as exc:
             reason = f"interrupted ({exc})"
             _err(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
