@@ -2,7 +2,8 @@
 # regenerate rather than edit. docs/deploy.md explains the set-up.
 #
 #   mkdir -p runs    # else the daemon creates ./runs as root and the supervisor cannot write
-#   docker compose up --abort-on-container-exit --exit-code-from supervisor
+#   licm-swarm key run.key    # the run key every role reads (once per run; never overwritten)
+#   LICM_UID=$(id -u) LICM_GID=$(id -g) docker compose up --abort-on-container-exit --exit-code-from supervisor
 #
 # runs the scenario to its end and exits with the supervisor's status (0 only if the run
 # completed; add --build after changing the code).  `world` is the world and the Zenoh router;
@@ -12,7 +13,8 @@
 # an init, so the SIGTERM it gets while it writes its results does not kill it (stop_grace_period
 # bounds the wait); during the run SIGTERM/Ctrl-C stops it cleanly with partial results.
 # Variables: LICM_RUN_ID (key prefix licm/<id>/ and results directory, default triangle),
-# LICM_UID/LICM_GID (owner of the results, default 1000:1000, the image's user).
+# LICM_UID/LICM_GID (every service's user: the owner of run.key and of the results, default
+# 1000:1000, the image's user), LICM_KEY_FILE (the key file, default ./run.key).
 # The same flags work with docker-compose 1.29 (`docker-compose up ...`).
 services:
   world:
@@ -21,6 +23,8 @@ services:
     command: ["world", "--shape", "triangle", "--mode", "router", "--listen", "tcp/0.0.0.0:7447"]
     environment:
       LICM_RUN_ID: "${LICM_RUN_ID:-triangle}"
+      LICM_KEY_FILE: /run/secrets/licm-run.key
+    volumes: ["${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro"]
     init: true
     expose: ["7447"]
     healthcheck:
@@ -29,43 +33,54 @@ services:
       timeout: 3s
       retries: 30
       start_period: 5s
+    user: "${LICM_UID:-1000}:${LICM_GID:-1000}"
   agent-1:
     image: licm-swarm:latest
     pull_policy: never
     command: ["agent", "--id", "1", "--shape", "triangle", "--mode", "client", "--connect", "tcp/world:7447"]
     environment:
       LICM_RUN_ID: "${LICM_RUN_ID:-triangle}"
+      LICM_KEY_FILE: /run/secrets/licm-run.key
+    volumes: ["${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro"]
     init: true
     depends_on:
       world:
         condition: service_healthy
+    user: "${LICM_UID:-1000}:${LICM_GID:-1000}"
   agent-2:
     image: licm-swarm:latest
     pull_policy: never
     command: ["agent", "--id", "2", "--shape", "triangle", "--mode", "client", "--connect", "tcp/world:7447"]
     environment:
       LICM_RUN_ID: "${LICM_RUN_ID:-triangle}"
+      LICM_KEY_FILE: /run/secrets/licm-run.key
+    volumes: ["${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro"]
     init: true
     depends_on:
       world:
         condition: service_healthy
+    user: "${LICM_UID:-1000}:${LICM_GID:-1000}"
   agent-3:
     image: licm-swarm:latest
     pull_policy: never
     command: ["agent", "--id", "3", "--shape", "triangle", "--mode", "client", "--connect", "tcp/world:7447"]
     environment:
       LICM_RUN_ID: "${LICM_RUN_ID:-triangle}"
+      LICM_KEY_FILE: /run/secrets/licm-run.key
+    volumes: ["${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro"]
     init: true
     depends_on:
       world:
         condition: service_healthy
+    user: "${LICM_UID:-1000}:${LICM_GID:-1000}"
   supervisor:
     image: licm-swarm:latest
     pull_policy: never
     command: ["supervise", "--shape", "triangle", "--mode", "client", "--connect", "tcp/world:7447", "--out", "/runs/${LICM_RUN_ID:-triangle}"]
     environment:
       LICM_RUN_ID: "${LICM_RUN_ID:-triangle}"
-    volumes: ["./runs:/runs"]
+      LICM_KEY_FILE: /run/secrets/licm-run.key
+    volumes: ["${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro", "./runs:/runs"]
     user: "${LICM_UID:-1000}:${LICM_GID:-1000}"
     stop_grace_period: 60s
     depends_on:

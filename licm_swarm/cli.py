@@ -365,9 +365,6 @@ def _up_secure_checks(topology: str | None, listen: list[str] | None, connect: l
     if topology == "peer":
         fail("--secure --topology peer: a secure run goes through one router that enforces the access rules "
              "(up --secure uses --topology router)")
-    if wait_for:
-        fail("--secure --wait-for: outside sessions have no credentials in a secure run (the access rules admit only the "
-             "run's roles)")
     if connect:
         fail("--secure --connect: the hub of a secure run is its only router (it holds the access rules); "
              "to run through another router, start the roles by hand (docs/deploy.md)")

@@ -38,6 +38,7 @@ MANIFEST = "manifest.json"
 ROLE_FILE = "role.json"
 RUN_KEY = "run.key"  # licm_swarm/auth.py KEY_FILE_NAME
 ROUTER = "router"
+OBSERVER = "observer"  # the credentials of outside followers: read-only (acl_rules)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", ROUTER, "world")  # compose's router / world service names
 DEFAULT_DAYS = 30
 
@@ -127,7 +128,7 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
                 .sign(ca_key, hashes.SHA256()))
         return cert.public_bytes(serialization.Encoding.PEM), pem_key(key)
 
-    roles = role_names(n)
+    roles = [*role_names(n), OBSERVER]
     passwords = {r: secrets.token_urlsafe(24) for r in roles}
     written: list[str] = []
 
@@ -153,7 +154,8 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
         put(f"{r}/key.pem", key, secret=True)
         put(f"{r}/password", passwords[r].encode(), secret=True)
         put(f"{r}/{ROLE_FILE}", _role_json(r, run_id, n))
-        put(f"{r}/{RUN_KEY}", run_key, secret=True)
+        if r != OBSERVER:  # an observer reads: it never holds the key that makes a run's messages
+            put(f"{r}/{RUN_KEY}", run_key, secret=True)
     manifest = {"run_id": run_id, "agents": n, "hosts": hosts, "roles": [ROUTER, *roles],
                 "not_after": end.isoformat(timespec="seconds")}
     put(MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
@@ -233,6 +235,13 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
              egress=[*seen([f"{p}/agent/*/*"], [f"{p}/alive/world", f"{p}/alive/agent/*"]),
                      (["put"], [f"{p}/world/state/{i}", f"{p}/world/rx/{i}", f"{p}/ctl"]),
                      (["reply"], [f"{p}/scenario/world"]), (["query"], [f"{p}/scenario/{me}", f"{p}/scenario/*"])])
+    # outside followers: read the telemetry, the statuses and the tokens; declare their own token
+    # under observer/ (up --wait-for); put, answer or query nothing
+    role(OBSERVER,
+         ingress=[(["declare_subscriber"], [f"{p}/telemetry", f"{p}/status"]),
+                  (["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
+                  (["liveliness_token"], [f"{p}/observer/*"])],
+         egress=[(["put"], [f"{p}/telemetry", f"{p}/status"]), (["liveliness_token"], [f"{p}/alive/**"])])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

@@ -33,6 +33,7 @@ DEFAULT_PORT = 7447
 CONFIG_DIR = "/etc/licm-swarm"  # where a --config file is mounted inside the containers
 RUNS_DIR = "/runs"
 SECRETS_DIR = "/run/secrets/licm-swarm"  # where a secure service finds its own credentials (read-only)
+KEY_FILE = "/run/secrets/licm-run.key"  # where a plain service finds the run key (read-only)
 STOP_GRACE = "60s"  # the supervisor may take this long to write its results after compose says stop
 
 Yaml = Union[dict, list, str, int, float, bool, None]
@@ -105,7 +106,12 @@ def document(
             command = [*command, "--secure", SECRETS_DIR]
             volumes = (f"{_escape(_host_path(secure_dir))}/{name}:{SECRETS_DIR}:ro", *volumes)
             extra.setdefault("user", owner)
-        service: dict[str, Any] = {"image": image, **(first or {}), "command": command, "environment": dict(run_env)}
+            env = dict(run_env)
+        else:  # the run key (licm_swarm/auth.py), the same file for every role, read-only; 0600, so the owner runs it
+            volumes = (f"${{LICM_KEY_FILE:-./run.key}}:{KEY_FILE}:ro", *volumes)
+            extra.setdefault("user", owner)
+            env = {**run_env, "LICM_KEY_FILE": KEY_FILE}
+        service: dict[str, Any] = {"image": image, **(first or {}), "command": command, "environment": env}
         if mounts or volumes:
             service["volumes"] = [*mounts, *volumes]
         service.update(extra)
@@ -148,7 +154,8 @@ def header(scenario: Scenario, generator_args: list[str], run_id: str, secure: b
         "regenerate rather than edit. docs/deploy.md explains the set-up.",
         "",
         "  mkdir -p runs    # else the daemon creates ./runs as root and the supervisor cannot write",
-        "  docker compose up --abort-on-container-exit --exit-code-from supervisor",
+        "  licm-swarm key run.key    # the run key every role reads (once per run; never overwritten)",
+        "  LICM_UID=$(id -u) LICM_GID=$(id -g) docker compose up --abort-on-container-exit --exit-code-from supervisor",
         "",
         "runs the scenario to its end and exits with the supervisor's status (0 only if the run",
         "completed; add --build after changing the code).  `world` is the world and the Zenoh router;",
@@ -158,13 +165,14 @@ def header(scenario: Scenario, generator_args: list[str], run_id: str, secure: b
         "an init, so the SIGTERM it gets while it writes its results does not kill it (stop_grace_period",
         "bounds the wait); during the run SIGTERM/Ctrl-C stops it cleanly with partial results.",
         f"Variables: LICM_RUN_ID (key prefix licm/<id>/ and results directory, default {run_id}),",
-        "LICM_UID/LICM_GID (owner of the results, default 1000:1000, the image's user).",
+        "LICM_UID/LICM_GID (every service's user: the owner of run.key and of the results, default",
+        "1000:1000, the image's user), LICM_KEY_FILE (the key file, default ./run.key).",
         "The same flags work with docker-compose 1.29 (`docker-compose up ...`).",
     ]
     if secure:
-        lines = [line.replace("tcp/world", "tls/world") for line in lines]
+        lines = [line.replace("tcp/world", "tls/world") for line in lines if "licm-swarm key run.key" not in line]
         at = next(i for i, line in enumerate(lines) if line.startswith("Variables:"))
-        lines[at:at + 2] = [f"Secure (TLS, mTLS, user/password, the router's access rules): run id {run_id}, fixed by",
+        lines[at:at + 3] = [f"Secure (TLS, mTLS, user/password, the router's access rules): run id {run_id}, fixed by",
                         "the credentials; each service mounts only its own. LICM_UID/LICM_GID: every service's user,",
                         "the owner of the credentials (`LICM_UID=$(id -u) LICM_GID=$(id -g) docker compose up ...`)."]
     return "".join(f"# {line.replace(chr(10), ' ').replace(chr(13), ' ')}".rstrip() + "\n" for line in lines)

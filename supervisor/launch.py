@@ -301,8 +301,10 @@ class Supervisor:
         self.hub = f"tls/{host}:{free_port(host)}"  # the router's certificate names the host (and localhost)
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
         if outside:
-            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with credentials from {creds} "
-                 f"(Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**")
+            barrier = (f"; the first tick waits for {self.options.wait_for} liveliness token(s) under {self.keys.prefix}/observer/*"
+                       if self.options.wait_for else "")
+            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with the read-only credentials "
+                 f"{creds / secure.OBSERVER} (Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**{barrier}")
         hub_ep = Endpoints(mode="router", listen=(self.hub, *outside), connect=self.options.connect, secure=str(router.directory))
         return open_session(hub_ep), Endpoints(mode="client", connect=(self.hub,), secure=str(creds))
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import pytest
 
+from licm_swarm import auth
 from licm_swarm.scenarios import resolve
 from licm_swarm.supervisor import compose
 from licm_swarm.zsession import free_port
@@ -73,8 +74,10 @@ def test_generator_one_service_per_agent_same_scenario_everywhere():
         assert s["depends_on"] == {"world": {"condition": "service_healthy"}} and s["image"] == world["image"]
     sup = services["supervisor"]
     assert sup["command"][:7] == ["supervise", "--shape", "hexagon", "--mode", "client", "--connect", "tcp/world:7447"]
-    assert sup["command"][7:] == ["--out", "/runs/${LICM_RUN_ID:-hexagon}"] and sup["volumes"] == ["./runs:/runs"]
-    assert all(s["environment"] == {"LICM_RUN_ID": "${LICM_RUN_ID:-hexagon}"} for s in services.values())
+    key = "${LICM_KEY_FILE:-./run.key}:/run/secrets/licm-run.key:ro"  # the run key, the same file for every role
+    assert sup["command"][7:] == ["--out", "/runs/${LICM_RUN_ID:-hexagon}"] and sup["volumes"] == [key, "./runs:/runs"]
+    assert all(s["environment"] == {"LICM_RUN_ID": "${LICM_RUN_ID:-hexagon}", "LICM_KEY_FILE": "/run/secrets/licm-run.key"}
+               and key in s["volumes"] and s["user"] == "${LICM_UID:-1000}:${LICM_GID:-1000}" for s in services.values())
 
     # a config file is mounted into every container; overrides reach every role; $ is escaped
     scenario = resolve(config=REPO / "configs/examples/trap.toml", overrides=["stop.k_max=500"])
@@ -150,7 +153,7 @@ def test_docker_compose_validates_and_reads_back_the_files(tmp_path, variant):
         for name, want in expected["services"].items():
             got = services[name]
             assert got["command"] == [interpolate(a, env) for a in want["command"]], name
-            assert got["environment"] == {"LICM_RUN_ID": rid}
+            assert got["environment"] == {"LICM_RUN_ID": rid, "LICM_KEY_FILE": "/run/secrets/licm-run.key"}
             assert got["image"] == "licm-swarm:latest"
             assert got.get("depends_on", {}) == want.get("depends_on", {})
         assert services["supervisor"]["command"][-2:] == ["--out", f"/runs/{rid}"]
@@ -194,6 +197,8 @@ def test_compose_services_run_the_triangle_and_survive_compose_abort(tmp_path):
     env = clean_env(LICM_RUN_ID=run_id, PYTHONUNBUFFERED="1")
     runs = tmp_path / "runs"
     runs.mkdir()
+    key_file = tmp_path / "run.key"  # licm-swarm key run.key, as the file's header says
+    auth.write_key_file(key_file)
 
     def argv(service: dict) -> list[str]:
         out = []
@@ -206,6 +211,9 @@ def test_compose_services_run_the_triangle_and_survive_compose_abort(tmp_path):
 
     def start(name: str, cmd: list[str]) -> None:
         service_env = {**env, **{k: interpolate(v, env) for k, v in doc["services"][name]["environment"].items()}}
+        if service_env.get("LICM_KEY_FILE") == compose.KEY_FILE:  # the service's read-only mount of ./run.key
+            assert f"${{LICM_KEY_FILE:-./run.key}}:{compose.KEY_FILE}:ro" in doc["services"][name]["volumes"]
+            service_env["LICM_KEY_FILE"] = str(key_file)
         with open(tmp_path / f"{name}.log", "wb") as log:
             procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                            env=service_env, cwd=tmp_path, start_new_session=True)

@@ -115,6 +115,46 @@ def test_seal_queries_reach_only_the_roles_own_queryables(fleet):
         q.undeclare()
 
 
+def test_an_observer_reads_telemetry_and_statuses_and_writes_nothing(fleet):
+    """The credentials for outside followers (``observer``): telemetry, statuses and tokens in, its
+    own token under observer/ out (up --wait-for), nothing else - no put, no other subscription -
+    and no run key."""
+    d, hub, s, _ = fleet
+    p = "licm/acl"
+    assert not (d / "observer" / "run.key").exists() and (d / "world" / "run.key").exists()
+    obs = session(d / "observer", hub)
+    try:
+        tel, sub_t = collect(obs, f"{p}/telemetry")
+        status, sub_st = collect(obs, f"{p}/status")
+        spy, sub_spy = collect(obs, f"{p}/agent/*/*")  # not a follower's business: refused
+        ctl, sub_ctl = collect(s["agent-2"], f"{p}/ctl")
+        sup_status, sub_sup = collect(s["supervisor"], f"{p}/status")
+        seen: list[str] = []
+        live = s["supervisor"].liveliness().declare_subscriber(f"{p}/observer/**", lambda t: seen.append(str(t.key_expr)), history=True)
+        token = obs.liveliness().declare_token(f"{p}/observer/follower")
+
+        def delivered() -> bool:
+            s["world"].put(f"{p}/telemetry", b"tick")
+            s["world"].put(f"{p}/status", b"running")
+            s["agent-1"].put(f"{p}/agent/1/cmd", b"cmd")
+            obs.put(f"{p}/ctl", b"forged stop")
+            obs.put(f"{p}/status", b"forged done")
+            return bool(tel and status and seen)
+
+        assert wait_for(delivered, timeout=10, interval=0.1), (tel, status, seen)
+        for _ in range(20):
+            delivered()
+        time.sleep(0.3)
+        # (its own put reaches its own subscriber inside its session; the router never passed it on: see sup_status)
+        assert set(tel) == {f"{p}/telemetry=tick"} and set(status) - {f"{p}/status=forged done"} == {f"{p}/status=running"}
+        assert spy == [] and ctl == [] and set(sup_status) == {f"{p}/status=running"}, (spy, ctl, sup_status)
+        assert seen == [f"{p}/observer/follower"]
+        for x in (sub_t, sub_st, sub_spy, sub_ctl, sub_sup, live, token):
+            x.undeclare()
+    finally:
+        obs.close()
+
+
 def test_unauthenticated_sessions_cannot_join(fleet, tmp_path):
     d, hub, _, port = fleet
     with pytest.raises(zenoh.ZError):  # plain TCP on the TLS port
@@ -162,7 +202,6 @@ def test_refused_role_says_so_in_one_line_and_exits_2(fleet, run_cli, tmp_path):
 
 @pytest.mark.parametrize(("flags", "expected"), [
     (["--topology", "peer"], "--secure --topology peer: a secure run goes through one router"),
-    (["--wait-for", "1"], "--secure --wait-for: outside sessions have no credentials"),
     (["--listen", "tcp/127.0.0.1:0"], "--secure --listen tcp/127.0.0.1:0: not TLS"),
 ])
 def test_up_secure_refuses_contradictory_flags(run_cli, tmp_path, flags, expected):

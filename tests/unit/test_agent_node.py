@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from licm_swarm import engine, wire
+from licm_swarm import auth, engine, wire
 from licm_swarm.agent.node import AgentBrain
 from licm_swarm.scenarios import resolve
 from licm_swarm.world import physics
@@ -388,10 +388,16 @@ class _Payload:
 class _Sample:
     """A Zenoh sample for the shells' handlers (world/node.py ``Inbox``, agent/node.py ``AgentNode``)."""
 
-    def __init__(self, key: str, data: bytes, kind=None) -> None:
+    def __init__(self, key: str, data: bytes, kind=None, tagged: bool = True) -> None:
         self.key_expr = key
         self.payload = _Payload(data)
         self.kind = kind
+        # the run key's tag, as a role of the run sends it (the shells under test hold UNIT_KEY)
+        self.attachment = _Payload(UNIT_AUTH.tag(key, data)) if tagged else None
+
+
+UNIT_KEY = bytes(range(32))
+UNIT_AUTH = auth.Auth(UNIT_KEY)
 
 
 @dataclass

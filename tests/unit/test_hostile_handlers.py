@@ -20,7 +20,7 @@ from licm_swarm.world.channel import Broadcast, LinkConditions
 from licm_swarm.world.node import World
 from licm_swarm.zsession import Endpoints
 
-from .test_agent_node import _Sample
+from .test_agent_node import UNIT_KEY, _Sample
 
 PUT, DELETE = zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE
 ODD_IDS = ["0", "5", "-1", "007", "x", "1e3", "", "99999999999", "1.0", "२"]  # square: N = 4
@@ -31,7 +31,7 @@ def cmd(agent: int, k: int, **fields) -> bytes:
 
 
 def square_world() -> World:
-    w = World(resolve(shape="square"), "unit", Endpoints())
+    w = World(resolve(shape="square"), "unit", Endpoints(), key=UNIT_KEY)
     w.alive[:] = True
     return w
 
@@ -96,7 +96,7 @@ def test_answers_are_checked_against_the_rounds():
 
 
 def test_odd_liveliness_tokens_are_counted_and_change_no_membership():
-    w = World(resolve(shape="square"), "unit", Endpoints())
+    w = World(resolve(shape="square"), "unit", Endpoints(), key=UNIT_KEY)
     for text in ODD_IDS:
         for kind in (PUT, DELETE):
             w._on_alive(_Sample(f"{w.keys.prefix}/alive/agent/{text}", b"", kind))
@@ -121,7 +121,7 @@ def test_the_world_ignores_a_sequence_that_goes_backwards_or_jumps_too_far():
 
 
 def test_the_agent_counts_odd_tokens_and_ignores_ticks_past_the_run(tmp_path):
-    node = AgentNode(resolve(shape="square"), 2, "unit", Endpoints())
+    node = AgentNode(resolve(shape="square"), 2, "unit", Endpoints(), key=UNIT_KEY)
     for text in ODD_IDS:
         node._on_agent_alive(_Sample(f"{node.keys.prefix}/alive/agent/{text}", b"", PUT))
     node._on_agent_alive(_Sample(node.keys.alive_agent(3), b"", DELETE))
@@ -205,7 +205,7 @@ def test_the_world_batches_telemetry_but_never_past_its_limits_nor_around_a_proc
     # the world's own batch: 20 ms under lockstep, at most half a period under the realtime clock
     assert square_world().telemetry.max_wait_s == 0.02
     def realtime(hz: int) -> World:
-        return World(resolve(shape="square", overrides=["clock.mode=realtime", f"clock.rate_hz={hz}"]), "unit", Endpoints())
+        return World(resolve(shape="square", overrides=["clock.mode=realtime", f"clock.rate_hz={hz}"]), "unit", Endpoints(), key=UNIT_KEY)
 
     assert realtime(50).telemetry.max_wait_s == 0.01 and realtime(10).telemetry.max_wait_s == 0.02
     faults = [FaultConfig(kind="crash", target=2, start=100, restart_after=30), FaultConfig(kind="freeze", target=1, start=10, end=20),
@@ -271,3 +271,38 @@ def test_a_fault_target_may_be_an_integer_in_toml(tmp_path):
         bad.write_text(base + f'\n[[faults]]\nkind = "crash"\ntarget = {target}\nstart = 10\n')
         with pytest.raises(ConfigError):
             resolve(config=bad)
+
+
+def test_messages_without_the_run_key_s_tag_are_counted_and_change_nothing():
+    """Untagged, wrongly tagged, or tagged for another key: every handler drops them as
+    ``unauthenticated`` before decoding; ``ctl stop`` and ``ctl down`` included."""
+    w = World(resolve(shape="square"), "unit", Endpoints(), key=UNIT_KEY)
+    w.inbox.open("cmd", 3, {1, 2, 3, 4})
+    good = wire.encode_cmd(1, 3, (0.1, 0.1), False, False, [], {}, (1, 0.0, 0.0, 0.0))
+    w.inbox.offer(_Sample(w.keys.cmd(1), good, tagged=False))
+    moved = _Sample(w.keys.cmd(2), good)  # agent 1's tagged command replayed on agent 2's key
+    moved.key_expr = w.keys.cmd(2)
+    moved.attachment = _Sample(w.keys.cmd(1), good).attachment
+    w.inbox.offer(moved)
+    stop = wire.encode_ctl("stop", "forged")
+    w._on_ctl(_Sample(w.keys.ctl, stop, tagged=False))
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("down", agent=4), tagged=False))
+    assert w.inbox.rejects == {"unauthenticated": 4} and not w.inbox.round.got and not w.stop_requested.is_set()
+    w.inbox.offer(_Sample(w.keys.cmd(1), good))  # the real one is still taken
+    assert set(w.inbox.round.got) == {1}
+    w._on_alive(_Sample(w.keys.alive_agent(4), b"", PUT))
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("down", agent=4)))  # the supervisor's word: the process exited
+    assert w.alive.tolist() == [False, False, False, False] and 4 in w.inbox.dead
+    w._on_alive(_Sample(w.keys.alive_agent(4), b"", PUT))  # a token cannot bring it back
+    assert not w.alive[3]
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("up", agent=4)))  # restarted: its token counts again
+    assert w.alive[3]
+    node = AgentNode(resolve(shape="square"), 2, "unit", Endpoints(), key=UNIT_KEY)
+    node.pub_cmd = node.pub_pose = type("Pub", (), {"put": lambda self, data: sent.append(data)})()
+    sent: list[bytes] = []
+    rx = wire.encode_raw({"v": 1, "kind": "rx", "id": 2, "k": 0, "q": [3.0, 0.0]})
+    node._on_sample(_Sample(node.rx_key, rx, tagged=False))
+    node._on_ctl(_Sample(node.keys.ctl, stop, tagged=False))
+    assert not sent and not node.stop.is_set() and node.brain.rejects == {"unauthenticated": 2}
+    node._on_sample(_Sample(node.rx_key, rx))
+    assert len(sent) == 1

@@ -37,7 +37,7 @@ def cn(c: x509.Certificate) -> str:
 def test_init_writes_a_ca_signed_certificate_and_a_password_per_role(made):
     d, res = made
     assert res.returncode == 0, res.stderr
-    roles = ["router", "world", "supervisor", "agent-1", "agent-2", "agent-3", "agent-4"]
+    roles = ["router", "world", "supervisor", "agent-1", "agent-2", "agent-3", "agent-4", "observer"]
     assert sorted(p.name for p in d.iterdir() if p.is_dir()) == sorted(roles)
     manifest = json.loads((d / "manifest.json").read_text())
     assert manifest["run_id"] == "exp1" and manifest["agents"] == 4 and manifest["hosts"] == ["world", "10.1.2.3"]
@@ -67,7 +67,10 @@ def test_secrets_are_private_and_never_printed(made):
     assert secure.permissions_problems(d) == []
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     secrets_ = [p for p in d.rglob("*") if p.name in secure.SECRET_FILES]
-    assert len(secrets_) == 7 + 6 + 1  # a key per role, a password per client role, the router's dictionary
+    # a key per role, a password per client role, the router's dictionary, the run key of every role but the observer
+    assert len(secrets_) == 8 + 7 + 1 + 7
+    keys = {(p.parent.name, p.read_bytes()) for p in secrets_ if p.name == "run.key"}
+    assert len({k for _, k in keys}) == 1 and "observer" not in {r for r, _ in keys}
     for p in secrets_:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
     printed = res.stdout + res.stderr
