@@ -207,7 +207,7 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
         return [(["declare_subscriber"], subscribers), (["liveliness_token"], tokens), (["declare_queryable"], [f"{p}/scenario/*"])]
 
     role("world",
-         ingress=[(["put"], [f"{p}/world/**", f"{p}/telemetry", f"{p}/status"]),
+         ingress=[(["put"], [f"{p}/world/state/*", f"{p}/world/rx/*", f"{p}/telemetry", f"{p}/status"]),
                   (["declare_subscriber"], [f"{p}/agent/*/*", f"{p}/ctl"]),
                   (["declare_liveliness_subscriber"], [f"{p}/alive/agent/*"]),
                   (["liveliness_token"], [f"{p}/alive/world"]),

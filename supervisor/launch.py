@@ -158,6 +158,7 @@ class Supervisor:
         self._session: zenoh.Session | None = None
         self._exited: dict[int, float] = {}  # agent -> when the OS said its process ended (until a restart)
         self._forged: set[int] = set()  # agents whose exited process still had a token: reported once
+        self._bad_tokens: set[str] = set()  # tokens of no role of the run that are up (counted when they appeared)
         self.first_tick_s: float | None = None
         self.command_first_tick_s: float | None = None  # the same, from the start of this process
         self.hub = ""
@@ -258,6 +259,15 @@ class Supervisor:
         for a in self._exited:
             if a not in self._forged and self.keys.alive_agent(a) in self.watch.tokens:
                 self._forged_token(a)
+
+    def _count_token(self, key: str, up: bool) -> None:
+        """A token of no role of the run is ``bad_key``, counted once each time it appears (a
+        sample delivered twice, from the history and live, counts once), before or during the run."""
+        if not up:
+            self._bad_tokens.discard(key)
+        elif key not in self._bad_tokens and self.intake.token(key, False) is None and key != self.keys.alive_world:
+            self._bad_tokens.add(key)
+            self.intake.rejects["bad_key"] += 1
 
     def _forged_token(self, agent: int) -> None:
         self._forged.add(agent)
@@ -505,12 +515,13 @@ class Supervisor:
                         self.faults.restart_now(extra["rejoin"], held if isinstance(held, int) else writer.last_tick or 0)
                 elif kind == "token":
                     event = json.loads(payload)
+                    self._count_token(event["key"], event["up"])
                     # membership changes only: a token's arrival still queued from the start-up, or a
                     # liveliness sample delivered twice (history and live), is not an agent coming up
                     if (event["key"] in up_now) == event["up"]:
                         continue
                     (up_now.add if event["up"] else up_now.discard)(event["key"])
-                    agent = self.intake.token(event["key"], event["up"])
+                    agent = self.keys.parse_alive_agent(event["key"], n)
                     if agent is not None and event["up"] and agent in self._exited and agent not in self._forged:
                         self._forged_token(agent)  # its process is gone (the OS says so): this token is someone else's
                     if agent is not None:
@@ -686,11 +697,14 @@ class Supervisor:
                                        f"on run id {self.run_id!r} (same --run-id and scenario on every role?)")
                 raise RunAborted(f"startup timed out after {self.options.startup_timeout:g} s; missing {missing}")
             try:
-                kind, _ = self.watch.inbox.get(timeout=0.05)
+                kind, payload = self.watch.inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
             if kind == "unauthenticated":  # (the rest, before the start, is no tick of the run)
                 self.intake.rejects["unauthenticated"] += 1
+            elif kind == "token":  # a token of no agent of the run is counted before the start too
+                event = json.loads(payload)
+                self._count_token(event["key"], event["up"])
 
 
 class Progress:

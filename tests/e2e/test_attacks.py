@@ -23,6 +23,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 
 from licm_swarm.zsession import free_port
@@ -38,7 +39,7 @@ def events(run_dir: Path) -> list[dict]:
 class Attacker:
     """A plain Zenoh client of the run ``run`` at ``endpoint`` (client mode, as docs/protocol.md says)."""
 
-    def __init__(self, endpoint: str, run: str, leader_token: bool = False) -> None:
+    def __init__(self, endpoint: str, run: str, leader_token: bool = False, seals: bool = True) -> None:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -52,9 +53,9 @@ class Attacker:
         self.sent = 0
         self.stop = threading.Event()
         self.keep = [self.session.declare_subscriber(f"{self.p}/telemetry", self._on_tel),
-                     self.session.declare_subscriber(f"{self.p}/status", self._on_status),
-                     # every seal query of the run is answered (the default query target asks this one first)
-                     self.session.declare_queryable(f"{self.p}/scenario/**", self._on_query)]
+                     self.session.declare_subscriber(f"{self.p}/status", self._on_status)]
+        if seals:  # every seal query of the run is answered (the default query target asks this one first)
+            self.keep.append(self.session.declare_queryable(f"{self.p}/scenario/**", self._on_query))
         if leader_token:  # a second token under the leader's key (agent 4 of the square), from the start
             self.keep.append(self.session.liveliness().declare_token(f"{self.p}/alive/agent/4"))
         self.keep.append(self.session.liveliness().declare_token(f"{self.p}/observer/attacker"))  # last: starts the run
@@ -236,3 +237,51 @@ def test_the_run_key_is_nowhere_in_the_run_directory_or_the_output(tmp_path):
         data = f.read_bytes()
         assert not any(n in data for n in needles), f
     assert not re.search(rb"LICM_RUN_KEY=", stdout + stderr)
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_a_flood_is_counted_message_by_message(start, tmp_path, clock):
+    """A flood on agent 2's cmd key (to the world), then on agent 3's rx key (to agent 3), each as
+    fast as this client can put (congestion control BLOCK: the sender waits rather than drops, so
+    every message it sent reaches the run): every one is counted by its receiver, none is lost
+    uncounted, and the run completes.  The tick rate before and during each flood is printed."""
+    out, run = tmp_path / "flood", f"flood-{clock}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    k_max = 700 if clock == "realtime" else 2000
+    pace = ["--rate", "100"] if clock == "realtime" else ["--set", "environment.target=[4000.0, 4000.0]"]  # to k_max
+    flood_s = 1.5 if clock == "realtime" else 0.7
+    proc = start(["up", "--shape", "square", "--clock", clock, *pace, "--set", f"stop.k_max={k_max}", "--run-id", run,
+                  "--out", str(out), "--quiet", "--no-plots", "--listen", endpoint, "--wait-for", "1", "--wait-for-timeout", "60"])
+    attacker = Attacker(endpoint, run, seals=False)  # the flood only: the counts are its messages'
+    sent: dict[str, int] = {}
+    rates: dict[str, float] = {}
+    try:
+        assert wait_for(lambda: attacker.tick >= 50, timeout=60), attacker.tick
+        t0, k0 = time.monotonic(), attacker.tick
+        time.sleep(0.5)
+        rates["before"] = (attacker.tick - k0) / (time.monotonic() - t0)
+        payload = msgpack.packb({"v": 1, "kind": "cmd", "id": 2, "k": 1, "u": [1.0, 1.0], "srm": False, "trig": False, "refused": [],
+                                 "rej": {}, "next": None})
+        for name, key in (("cmd", f"{attacker.p}/agent/2/cmd"), ("rx", f"{attacker.p}/world/rx/3")):
+            pub = attacker.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            count, t0, k0 = 0, time.monotonic(), attacker.tick
+            while time.monotonic() - t0 < flood_s:
+                for _ in range(100):
+                    pub.put(payload)
+                count += 100
+            wall = time.monotonic() - t0
+            rates[name] = (attacker.tick - k0) / wall
+            sent[name] = count
+            print(f"flood on {key}: {count} messages in {wall:.2f} s ({count / wall:.0f}/s); ticks/s {rates[name]:.0f} "
+                  f"(before {rates['before']:.0f})")
+            pub.undeclare()
+        assert attacker.tick < k_max - 50 and not attacker.done.is_set(), "the run ended during the flood"
+        code, _, stderr = proc.wait(timeout=120)
+    finally:
+        attacker.close()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] and code in (0, 1), stderr
+    rej = m["rejected"]
+    assert rej["world"].get("unauthenticated") == sent["cmd"], (rej["world"], sent)
+    assert rej["agents"]["3"].get("unauthenticated") == sent["rx"], (rej["agents"]["3"], sent)
+    print(f"counted: world {rej['world']}, agent 3 {rej['agents']['3']}; sent {sent}")

@@ -109,8 +109,13 @@ def test_access_rules_read_back_are_least_privilege(made):
         assert allowed(me, "egress", "liveliness_token") == {f"{p}/alive/world", f"{p}/alive/agent/*"}
     assert allowed("supervisor", "ingress", "put") == {f"{p}/ctl"}
     assert allowed("supervisor", "ingress", "liveliness_token") == set()
-    assert allowed("world", "ingress", "put") == {f"{p}/world/**", f"{p}/telemetry", f"{p}/status"}
+    assert allowed("world", "ingress", "put") == {f"{p}/world/state/*", f"{p}/world/rx/*", f"{p}/telemetry", f"{p}/status"}
     assert allowed("world", "ingress", "liveliness_token") == {f"{p}/alive/world"}
+    # outside followers read: no put, no query, no queryable, a token under observer/ only
+    assert allowed("observer", "ingress", "declare_subscriber") == {f"{p}/telemetry", f"{p}/status"}
+    for kind in ("put", "query", "declare_queryable", "reply", "delete"):
+        assert allowed("observer", "ingress", kind) == set(), kind
+    assert allowed("observer", "ingress", "liveliness_token") == {f"{p}/observer/*"}
     # nothing anywhere outside the run's prefix
     assert all(k.startswith(f"{p}/") for r in rules.values() for k in r["key_exprs"])
 
