@@ -13,10 +13,34 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from licm_swarm import auth
 from licm_swarm.zsession import free_port
 from tests.e2e.conftest import CLI, kill_process_group, trajectory
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(autouse=True)
+def run_key(tmp_path, monkeypatch) -> Path:
+    """Roles started by hand share one run key file (``licm-swarm key FILE``), here through the
+    environment (``LICM_KEY_FILE``) that every command of a test inherits."""
+    path = tmp_path / "run.key"
+    auth.write_key_file(path)
+    monkeypatch.setenv(auth.ENV_KEY_FILE, str(path))
+    return path
+
+
+def test_a_role_without_the_run_key_refuses_in_one_line(tmp_path, monkeypatch, run_key):
+    monkeypatch.delenv(auth.ENV_KEY_FILE)
+    cmds = [["world", "--shape", "triangle"], ["agent", "--id", "1", "--shape", "triangle"],
+            ["supervise", "--shape", "triangle", "--connect", "tcp/127.0.0.1:9"],
+            ["world", "--shape", "triangle", "--key-file", str(tmp_path / "missing.key")]]
+    for code, _, stderr in run_all(cmds, tmp_path):
+        assert code == 2 and stderr.count("\n") == 1 and ("no run key" in stderr or "cannot read" in stderr), stderr
+        assert "Traceback" not in stderr
+    run_key.chmod(0o644)  # a key others can read is refused, and never printed
+    code, _, stderr = run_all([["world", "--shape", "triangle", "--key-file", str(run_key)]], tmp_path)[0]
+    assert code == 2 and "chmod 600" in stderr and run_key.read_text().strip() not in stderr
 
 
 def events(run_dir: Path, kind: str) -> list[dict]:
