@@ -255,10 +255,14 @@ class AgentNode:
         elif msg.cmd in ("down", "up") and msg.agent is not None:
             # the supervisor's word on a process (it knows an exit from the OS): a token cannot mask it
             with self.lock:
-                if (msg.cmd == "down") != (msg.agent in self.exited):
-                    (self.exited.add if msg.cmd == "down" else self.exited.discard)(msg.agent)
+                if msg.cmd == "down" and msg.agent not in self.exited:
+                    self.exited.add(msg.agent)
+                    self.brain.on_membership(msg.agent, False)
+                elif msg.cmd == "up" and msg.agent in self.exited:
+                    self.exited.discard(msg.agent)
+                    # (tokens seen since the start only: one already up then is not in token_up, and its new one is yet to come)
                     if msg.agent in self.token_up:
-                        self.brain.on_membership(msg.agent, msg.cmd == "up")
+                        self.brain.on_membership(msg.agent, True)
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         agent = self.keys.parse_alive_agent(str(sample.key_expr), self.brain.form.n)

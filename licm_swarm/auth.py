@@ -1,9 +1,9 @@
 """The run key: every message of a run carries a MAC that only the run's roles can make.
 
 Anyone on the Zenoh network can read a run (the payloads are unchanged: outside followers need
-nothing); only the holders of the run's key can write to it.  Every put, seal reply and query of a
-role carries a tag in its Zenoh *attachment*: the first :data:`TAG_BYTES` bytes of keyed BLAKE2b
-over the key expression and the payload.  The key expression holds the run id
+nothing); only the holders of the run's key can write to it.  Every put and every seal answer of
+a role carries a tag in its Zenoh *attachment*: the first :data:`TAG_BYTES` bytes of keyed BLAKE2b
+over the key expression and the payload (liveliness tokens cannot carry one: docs/protocol.md).  The key expression holds the run id
 (``licm/<run>/...``), so a message copied onto another key or into another run does not verify;
 the key itself is made fresh for every run.  A receiver drops a message whose tag is missing or
 wrong and counts it as ``unauthenticated``.

@@ -321,8 +321,8 @@ class World:
             if up == (agent not in self.exited):
                 return
             (self.exited.discard if up else self.exited.add)(agent)
-            if agent not in self.token_up:
-                return  # its token is already gone (or not yet back): nothing changes now
+            if (agent not in self.token_up) if up else not self.core.alive[agent - 1]:
+                return  # down: it already is; up: its token is not back yet (it comes up with it)
             self.membership.append(self.core.set_alive(agent, up))
         with self.inbox.cond:
             (self.inbox.dead.discard if up else self.inbox.dead.add)(agent)

@@ -306,3 +306,9 @@ def test_messages_without_the_run_key_s_tag_are_counted_and_change_nothing():
     assert not sent and not node.stop.is_set() and node.brain.rejects == {"unauthenticated": 2}
     node._on_sample(_Sample(node.rx_key, rx))
     assert len(sent) == 1
+    # the supervisor's ctl down holds for an agent whose token this agent never saw come up (it was
+    # up before this agent's subscriber), and a token then does not bring it back
+    node._on_ctl(_Sample(node.keys.ctl, wire.encode_ctl("down", agent=4)))
+    assert 3 in node.brain.dead
+    node._on_agent_alive(_Sample(node.keys.alive_agent(4), b"", PUT))
+    assert 3 in node.brain.dead
