@@ -137,13 +137,15 @@ def attacked_up(start, out: Path, run: str, *extra: str, leader_token: bool = Fa
     return code, stdout, stderr, attacker
 
 
-def test_forged_control_plane_and_data_plane_change_nothing_and_are_counted(start, tmp_path):
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_forged_control_plane_and_data_plane_change_nothing_and_are_counted(start, tmp_path, clock):
     from licm_swarm.scenarios import resolve
     from licm_swarm.supervisor.sim import run_sim
 
     assert run_sim(resolve("square", overrides=[f"stop.k_max={K_MAX}"]), tmp_path / "sim", plots=False, echo=lambda *_: None) == 1
     out = tmp_path / "attacked"
-    code, stdout, stderr, attacker = attacked_up(start, out, "attacked-square")
+    pace = ["--clock", "realtime", "--rate", "100"] if clock == "realtime" else []
+    code, stdout, stderr, attacker = attacked_up(start, out, f"attacked-{clock}", *pace)
     assert attacker.sent > 500 and attacker.frame is not None  # telemetry, rx and cmd were forged too
     m = json.loads((out / "metrics.json").read_text())
     print(f"attacked: {attacker.sent} forgeries; rejected {m['rejected']}")
@@ -160,9 +162,11 @@ def test_forged_control_plane_and_data_plane_change_nothing_and_are_counted(star
     kinds = {e["kind"] for e in events(out)}
     assert not kinds & {"agent_down", "agent_up", "disagreement"}, kinds
     assert all(c in (0, 143) for c in m["exit_codes"].values()), m["exit_codes"]
-    # the data plane: forged rx (3 m off) and cmd for the tick in progress moved no agent
+    # the data plane: forged rx (3 m off) and cmd for the tick in progress moved no agent (the
+    # realtime clock may hold a late command of a loaded machine: then it is not sim's tick for tick)
     q_up, q_sim = trajectory(out), trajectory(tmp_path / "sim")
-    assert q_up.shape == q_sim.shape and np.array_equal(q_up, q_sim)
+    if clock == "lockstep" or m["world"]["late_cmds"] == 0:
+        assert q_up.shape == q_sim.shape and np.array_equal(q_up, q_sim)
 
 
 def test_a_token_cannot_mask_a_crash_and_forged_telemetry_cannot_aim_the_kill(start, tmp_path):
