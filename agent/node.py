@@ -212,6 +212,7 @@ class AgentNode:
         self.lock = threading.Lock()
         self.token_up: set[int] = set()  # agents whose liveliness token is up
         self.exited: set[int] = set()  # agents whose process the supervisor said has exited (ctl down)
+        self.ctl_seq = 0  # the last ctl down / up taken
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -255,6 +256,10 @@ class AgentNode:
         elif msg.cmd in ("down", "up") and msg.agent is not None:
             # the supervisor's word on a process (it knows an exit from the OS): a token cannot mask it
             with self.lock:
+                if msg.seq <= self.ctl_seq:
+                    self.brain.rejects["old_tick"] += 1  # a replay of one already taken
+                    return
+                self.ctl_seq = msg.seq
                 if msg.cmd == "down" and msg.agent not in self.exited:
                     self.exited.add(msg.agent)
                     self.brain.on_membership(msg.agent, False)

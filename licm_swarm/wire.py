@@ -218,6 +218,8 @@ class CtlMsg(_Msg):
     cmd: Literal["start", "stop", "down", "up"]
     reason: str = Field("", max_length=200)
     agent: AgentId | None = None
+    # down / up: counts the supervisor's process messages from 1, so that a replayed one is old
+    seq: Count = 0
 
 
 class StatusMsg(BaseModel):
@@ -322,9 +324,9 @@ def encode_cmd(agent: int, k: int, u: tuple[float, float], srm: bool, trig: bool
     return encode_raw(cmd_map(agent, k, u, srm, trig, refused, rej, next_broadcast))
 
 
-def encode_ctl(cmd: Literal["start", "stop", "down", "up"], reason: str = "", agent: int | None = None) -> bytes:
+def encode_ctl(cmd: Literal["start", "stop", "down", "up"], reason: str = "", agent: int | None = None, seq: int = 0) -> bytes:
     """:class:`CtlMsg`: supervisor -> all."""
-    return encode(CtlMsg(cmd=cmd, reason=reason, agent=agent))
+    return encode(CtlMsg(cmd=cmd, reason=reason, agent=agent, seq=seq))
 
 
 def encode_status(kind: str, **fields: Any) -> bytes:

@@ -156,6 +156,7 @@ class Supervisor:
         self.last_telemetry: Telemetry | None = None
         self._tel_times: tuple[float, float, int, int] | None = None  # (first, last) arrival, (first, last) tick
         self._session: zenoh.Session | None = None
+        self._ctl_seq = 0  # ctl down / up sent so far (a receiver takes only newer ones)
         self._exited: dict[int, float] = {}  # agent -> when the OS said its process ended (until a restart)
         self._forged: set[int] = set()  # agents whose exited process still had a token: reported once
         self._bad_tokens: set[str] = set()  # tokens of no role of the run that are up (counted when they appeared)
@@ -230,8 +231,9 @@ class Supervisor:
 
     def _ctl(self, cmd: Literal["down", "up"], agent: int) -> None:
         if self._session is not None:
+            self._ctl_seq += 1
             try:
-                auth.put(self._session, self.auth, self.keys.ctl, wire.encode_ctl(cmd, agent=agent))
+                auth.put(self._session, self.auth, self.keys.ctl, wire.encode_ctl(cmd, agent=agent, seq=self._ctl_seq))
             except zenoh.ZError:
                 pass
 

@@ -253,6 +253,7 @@ class World:
         self._alive_lock = threading.Lock()
         self.token_up: set[int] = set()  # agents whose liveliness token is up
         self.exited: set[int] = set()  # agents whose process the supervisor said has exited (ctl down)
+        self.ctl_seq = 0  # the last ctl down / up taken
         self.membership: list[tuple[float, int, bool, bool]] = []  # (wall time, id, up, was up)
         # the publishers, declared by run() (tests and the benchmark put their own in)
         self.pub_state: list[Any] = []
@@ -284,10 +285,13 @@ class World:
             self.inbox.reject(rej.reason)
             return
         if msg.cmd in ("down", "up"):
-            if msg.agent is not None and msg.agent <= self.form.n:
-                self._process(msg.agent, msg.cmd == "up")
-            else:
+            if msg.agent is None or msg.agent > self.form.n:
                 self.inbox.reject("bad_id")
+            elif msg.seq <= self.ctl_seq:
+                self.inbox.reject("old_tick")  # a replay of one already taken
+            else:
+                self.ctl_seq = msg.seq
+                self._process(msg.agent, msg.cmd == "up")
         elif msg.cmd == "start":
             self.started.set()
         elif msg.cmd == "stop":

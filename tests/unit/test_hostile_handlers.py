@@ -291,12 +291,14 @@ def test_messages_without_the_run_key_s_tag_are_counted_and_change_nothing():
     w.inbox.offer(_Sample(w.keys.cmd(1), good))  # the real one is still taken
     assert set(w.inbox.round.got) == {1}
     w._on_alive(_Sample(w.keys.alive_agent(4), b"", PUT))
-    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("down", agent=4)))  # the supervisor's word: the process exited
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("down", agent=4, seq=1)))  # the supervisor's word: the process exited
     assert w.alive.tolist() == [False, False, False, False] and 4 in w.inbox.dead
     w._on_alive(_Sample(w.keys.alive_agent(4), b"", PUT))  # a token cannot bring it back
     assert not w.alive[3]
-    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("up", agent=4)))  # restarted: its token counts again
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("up", agent=4, seq=2)))  # restarted: its token counts again
     assert w.alive[3]
+    w._on_ctl(_Sample(w.keys.ctl, wire.encode_ctl("down", agent=4, seq=1)))  # the first one replayed: old
+    assert w.alive[3] and w.inbox.rejects["old_tick"] == 1
     node = AgentNode(resolve(shape="square"), 2, "unit", Endpoints(), key=UNIT_KEY)
     node.pub_cmd = node.pub_pose = type("Pub", (), {"put": lambda self, data: sent.append(data)})()
     sent: list[bytes] = []
@@ -308,7 +310,7 @@ def test_messages_without_the_run_key_s_tag_are_counted_and_change_nothing():
     assert len(sent) == 1
     # the supervisor's ctl down holds for an agent whose token this agent never saw come up (it was
     # up before this agent's subscriber), and a token then does not bring it back
-    node._on_ctl(_Sample(node.keys.ctl, wire.encode_ctl("down", agent=4)))
+    node._on_ctl(_Sample(node.keys.ctl, wire.encode_ctl("down", agent=4, seq=1)))
     assert 3 in node.brain.dead
     node._on_agent_alive(_Sample(node.keys.alive_agent(4), b"", PUT))
     assert 3 in node.brain.dead
