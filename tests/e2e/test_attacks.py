@@ -39,7 +39,7 @@ def events(run_dir: Path) -> list[dict]:
 class Attacker:
     """A plain Zenoh client of the run ``run`` at ``endpoint`` (client mode, as docs/protocol.md says)."""
 
-    def __init__(self, endpoint: str, run: str, leader_token: bool = False, seals: bool = True) -> None:
+    def __init__(self, endpoint: str, run: str, leader_token: bool = False, seals: bool = True, bad_tokens: bool = False) -> None:
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -58,6 +58,8 @@ class Attacker:
             self.keep.append(self.session.declare_queryable(f"{self.p}/scenario/**", self._on_query))
         if leader_token:  # a second token under the leader's key (agent 4 of the square), from the start
             self.keep.append(self.session.liveliness().declare_token(f"{self.p}/alive/agent/4"))
+        if bad_tokens:  # tokens of no role of the run, before the first tick
+            self.keep += [self.session.liveliness().declare_token(f"{self.p}/alive/{tail}") for tail in ("agent/0", "agent/9", "x")]
         self.keep.append(self.session.liveliness().declare_token(f"{self.p}/observer/attacker"))  # last: starts the run
 
     def _on_tel(self, sample: zenoh.Sample) -> None:
@@ -121,11 +123,12 @@ class Attacker:
         self.session.close()
 
 
-def attacked_up(start, out: Path, run: str, *extra: str, leader_token: bool = False) -> tuple[int, str, str, Attacker]:
+def attacked_up(start, out: Path, run: str, *extra: str, leader_token: bool = False,
+                bad_tokens: bool = False) -> tuple[int, str, str, Attacker]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = start(["up", "--shape", "square", "--set", f"stop.k_max={K_MAX}", "--run-id", run, "--out", str(out), "--quiet",
                   "--no-plots", "--listen", endpoint, "--wait-for", "1", "--wait-for-timeout", "60", *extra])
-    attacker = Attacker(endpoint, run, leader_token)
+    attacker = Attacker(endpoint, run, leader_token, bad_tokens=bad_tokens)
     flood = threading.Thread(target=attacker.flood, daemon=True)
     flood.start()
     try:
@@ -145,7 +148,7 @@ def test_forged_control_plane_and_data_plane_change_nothing_and_are_counted(star
     assert run_sim(resolve("square", overrides=[f"stop.k_max={K_MAX}"]), tmp_path / "sim", plots=False, echo=lambda *_: None) == 1
     out = tmp_path / "attacked"
     pace = ["--clock", "realtime", "--rate", "100"] if clock == "realtime" else []
-    code, stdout, stderr, attacker = attacked_up(start, out, f"attacked-{clock}", *pace)
+    code, stdout, stderr, attacker = attacked_up(start, out, f"attacked-{clock}", *pace, bad_tokens=True)
     assert attacker.sent > 500 and attacker.frame is not None  # telemetry, rx and cmd were forged too
     m = json.loads((out / "metrics.json").read_text())
     print(f"attacked: {attacker.sent} forgeries; rejected {m['rejected']}")
@@ -156,6 +159,7 @@ def test_forged_control_plane_and_data_plane_change_nothing_and_are_counted(star
     # every forgery reached a process and was counted there, none was taken
     rej = m["rejected"]
     assert rej["supervisor"].get("unauthenticated", 0) > 100, rej
+    assert rej["supervisor"].get("bad_key") == 3, rej  # the odd tokens, declared before the first tick, counted once each
     assert rej["world"].get("unauthenticated", 0) > 100, rej
     assert all(r.get("unauthenticated", 0) > 10 for r in rej["agents"].values()), rej
     # the forged statuses are no events; the forged seals blamed no role (every role ran and stopped cleanly)
