@@ -29,7 +29,7 @@ from typing import Mapping, NamedTuple
 
 import zenoh
 
-from licm_swarm import logs, seal, secure, wire
+from licm_swarm import auth, logs, seal, secure, wire
 from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
@@ -213,8 +213,11 @@ class AgentBrain:
 class AgentNode:
     """The process shell around :class:`AgentBrain`: Zenoh session, token, callbacks, shutdown."""
 
-    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False) -> None:
+    def __init__(self, scenario: Scenario, agent_id: int, run_id: str, endpoints: Endpoints, rejoin: bool = False,
+                 key: bytes | None = None) -> None:
         self.scenario = scenario
+        # the run key (licm_swarm/auth.py); without one (tests, benchmarks) a key of its own, which no other role holds
+        self.auth = auth.Auth(key if key is not None else auth.new_key())
         self.brain = AgentBrain(scenario, agent_id)
         self.rejoin = rejoin
         self.keys = wire.Keys(run_id)
@@ -226,6 +229,9 @@ class AgentNode:
         # Zenoh calls back from several threads: one brain at a time (its counters, its neighbour
         # table, the membership that prunes it)
         self.lock = threading.Lock()
+        self.token_up: set[int] = set()  # agents whose liveliness token is up
+        self.exited: set[int] = set()  # agents whose process the supervisor said has exited (ctl down)
+        self.ctl_seq = 0  # the last ctl down / up taken
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         with self.lock:
@@ -235,20 +241,29 @@ class AgentNode:
         key = str(sample.key_expr)
         brain = self.brain
         try:
+            if key != self.state_key and key != self.rx_key:
+                brain.rejects["bad_key"] += 1
+                return
+            payload = sample.payload.to_bytes()
+            if not self.auth.verify(key, payload, sample.attachment):
+                brain.rejects["unauthenticated"] += 1  # not the world's: it must not win the tick's race
+                return
             if key == self.state_key:
-                reply = brain.on_state(wire.decode(sample.payload.to_bytes(), wire.StateMsg, brain.id))
+                reply = brain.on_state(wire.decode(payload, wire.StateMsg, brain.id))
                 if reply is not None:
                     self.pub_pose.put(wire.encode_raw(reply))
-            elif key == self.rx_key:
-                reply = brain.on_rx(wire.decode_rx(sample.payload.to_bytes(), brain.id))
+            else:
+                reply = brain.on_rx(wire.decode_rx(payload, brain.id))
                 if reply is not None:
                     self.pub_cmd.put(wire.encode_raw(reply))
-            else:
-                brain.rejects["bad_key"] += 1
         except wire.Reject as rej:
             brain.rejects[rej.reason] += 1
 
     def _on_ctl(self, sample: zenoh.Sample) -> None:
+        if not self.auth.sample_ok(sample):  # a stop from outside the run changes nothing
+            with self.lock:
+                self.brain.rejects["unauthenticated"] += 1
+            return
         try:
             msg = wire.decode(sample.payload.to_bytes(), wire.CtlMsg)
         except wire.Reject as rej:
@@ -257,13 +272,30 @@ class AgentNode:
             return
         if msg.cmd == "stop":
             self.stop.set()
+        elif msg.cmd in ("down", "up") and msg.agent is not None:
+            # the supervisor's word on a process (it knows an exit from the OS): a token cannot mask it
+            with self.lock:
+                if msg.seq <= self.ctl_seq:
+                    self.brain.rejects["old_tick"] += 1  # a replay of one already taken
+                    return
+                self.ctl_seq = msg.seq
+                if msg.cmd == "down" and msg.agent not in self.exited:
+                    self.exited.add(msg.agent)
+                    self.brain.on_membership(msg.agent, False)
+                elif msg.cmd == "up" and msg.agent in self.exited:
+                    self.exited.discard(msg.agent)
+                    # (tokens seen since the start only: one already up then is not in token_up, and its new one is yet to come)
+                    if msg.agent in self.token_up:
+                        self.brain.on_membership(msg.agent, True)
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         agent = self.keys.parse_alive_agent(str(sample.key_expr), self.brain.form.n)
         up = sample.kind == zenoh.SampleKind.PUT
         with self.lock:
             if agent is not None:
-                self.brain.on_membership(agent, up)
+                (self.token_up.add if up else self.token_up.discard)(agent)
+                if agent not in self.exited:
+                    self.brain.on_membership(agent, up)
             elif up:  # a token of no agent of this run (0, N + 1, "x", ...): counted when it appears
                 self.brain.rejects["bad_key"] += 1
 
@@ -288,9 +320,9 @@ class AgentNode:
             for a in range(1, self.brain.form.n + 1):
                 self.brain.on_membership(a, False)
         with closing(session, log):
-            self.pub_pose = session.declare_publisher(self.keys.pose(self.brain.id))
-            self.pub_cmd = session.declare_publisher(self.keys.cmd(self.brain.id))
-            subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = [
+            self.pub_pose = auth.Publisher(session.declare_publisher(self.keys.pose(self.brain.id)), self.auth)
+            self.pub_cmd = auth.Publisher(session.declare_publisher(self.keys.cmd(self.brain.id)), self.auth)
+            subs: list[zenoh.Subscriber[None] | zenoh.Queryable[None] | auth.Publisher] = [self.pub_pose, self.pub_cmd,
                 session.declare_subscriber(self.keys.to_agent(self.brain.id), self._on_sample),
                 session.declare_subscriber(self.keys.ctl, self._on_ctl),
                 session.liveliness().declare_subscriber(self.keys.alive_world, self._on_world_alive, history=True),
@@ -301,9 +333,10 @@ class AgentNode:
                     seen = self.keys.parse_alive_agent(str(reply.ok.key_expr), self.brain.form.n) if reply.ok is not None else None
                     if seen is not None:
                         with self.lock:
+                            self.token_up.add(seen)
                             self.brain.on_membership(seen, True)
             mine = seal.ScenarioSeal.of(self.scenario, f"agent-{self.brain.id}")
-            subs.append(seal.declare(session, self.keys.prefix, mine))
+            subs.append(seal.declare(session, self.keys.prefix, mine, self.auth))
             # declared last: whoever sees the token also sees the subscribers above
             settle_heap()
             token = session.liveliness().declare_token(self.keys.alive_agent(self.brain.id))
@@ -313,7 +346,12 @@ class AgentNode:
                 while not self.stop.wait(0.05 if not checked else 0.2):
                     if self.world_seen and not checked:  # the world runs this agent's scenario?
                         checked = True
-                        problems = seal.check(session, self.keys.prefix, mine, ["world"])
+                        attacks: list[str] = []
+                        problems = seal.check(session, self.keys.prefix, mine, ["world"], self.auth, attacks=attacks)
+                        for line in attacks:  # someone answered for the world: counted and said, never blamed on it
+                            with self.lock:
+                                self.brain.rejects["unauthenticated"] += 1
+                            log.warning("seal query: %s", line)
                         if problems:
                             log.error("refused: %s", problems[0])
                             refused = True
@@ -418,6 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", action="append", default=[])
     parser.add_argument("--secure", type=Path, help="credentials directory of a secure run (licm_swarm/secure.py)")
     parser.add_argument("--rejoin", action="store_true", help="restarted after a crash: learn who is alive first")
+    parser.add_argument("--key-file", type=Path, help="the run key (licm_swarm/auth.py); a child of up gets it from the launcher")
     args = parser.parse_args(argv)
     logs.configure(f"agent {args.id}")
     become_supervised_child()
@@ -428,8 +467,8 @@ def main(argv: list[str] | None = None) -> int:
         ep = Endpoints(args.mode, tuple(args.connect), tuple(args.listen))
         if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
             ep = secure.role_endpoints(ep, args.secure, f"agent-{args.id}", args.run_id, scenario.n)
-        node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin)
-    except (ConfigError, ValueError, secure.SecureError) as exc:
+        node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin, key=auth.load_key(args.key_file, ep.secure))
+    except (ConfigError, ValueError, secure.SecureError, auth.NoKey) as exc:
         log.error("%s", exc)
         return 2
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -36,7 +36,9 @@ if TYPE_CHECKING:
 ENV_SECURE_DIR = "LICM_SECURE_DIR"
 MANIFEST = "manifest.json"
 ROLE_FILE = "role.json"
+RUN_KEY = "run.key"  # licm_swarm/auth.py KEY_FILE_NAME
 ROUTER = "router"
+OBSERVER = "observer"  # the credentials of outside followers: read-only (acl_rules)
 DEFAULT_HOSTS = ("localhost", "127.0.0.1", ROUTER, "world")  # compose's router / world service names
 # kept beside the --host names (unless --no-loopback): the machine that made the credentials can still run them (up --secure-dir)
 LOOPBACK_HOSTS = ("localhost", "127.0.0.1")
@@ -128,7 +130,7 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
                 .sign(ca_key, hashes.SHA256()))
         return cert.public_bytes(serialization.Encoding.PEM), pem_key(key)
 
-    roles = role_names(n)
+    roles = [*role_names(n), OBSERVER]
     passwords = {r: secrets.token_urlsafe(24) for r in roles}
     written: list[str] = []
 
@@ -144,6 +146,8 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
     put(f"{ROUTER}/users", "".join(f"{r}:{passwords[r]}\n" for r in roles).encode(), secret=True)
     put(f"{ROUTER}/acl.json", (json.dumps(acl_rules(run_id, n), indent=1) + "\n").encode())
     put(f"{ROUTER}/{ROLE_FILE}", _role_json(ROUTER, run_id, n))
+    run_key = secrets.token_bytes(32).hex().encode() + b"\n"  # the run's MAC key (licm_swarm/auth.py), the same in every role's part
+    put(f"{ROUTER}/{RUN_KEY}", run_key, secret=True)
     for r in roles:
         _mkdir(directory / r)
         cert, key = leaf(r, server=False)
@@ -152,6 +156,8 @@ def init(directory: Path, run_id: str, n: int, hosts: list[str] | tuple[str, ...
         put(f"{r}/key.pem", key, secret=True)
         put(f"{r}/password", passwords[r].encode(), secret=True)
         put(f"{r}/{ROLE_FILE}", _role_json(r, run_id, n))
+        if r != OBSERVER:  # an observer reads: it never holds the key that makes a run's messages
+            put(f"{r}/{RUN_KEY}", run_key, secret=True)
     manifest = {"run_id": run_id, "agents": n, "hosts": hosts, "roles": [ROUTER, *roles],
                 "not_after": end.isoformat(timespec="seconds")}
     put(MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
@@ -236,7 +242,7 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
         return [(["declare_subscriber"], subscribers), (["liveliness_token"], tokens), (["declare_queryable"], [f"{p}/scenario/*"])]
 
     role("world",
-         ingress=[(["put"], [f"{p}/world/**", f"{p}/telemetry", f"{p}/status"]),
+         ingress=[(["put"], [f"{p}/world/state/*", f"{p}/world/rx/*", f"{p}/telemetry", f"{p}/status"]),
                   (["declare_subscriber"], [f"{p}/agent/*/*", f"{p}/ctl"]),
                   (["declare_liveliness_subscriber"], [f"{p}/alive/agent/*"]),
                   (["liveliness_token"], [f"{p}/alive/world"]),
@@ -264,6 +270,13 @@ def acl_rules(run_id: str, n: int) -> dict[str, Any]:
              egress=[*seen([f"{p}/agent/*/*"], [f"{p}/alive/world", f"{p}/alive/agent/*"]),
                      (["put"], [f"{p}/world/state/{i}", f"{p}/world/rx/{i}", f"{p}/ctl"]),
                      (["reply"], [f"{p}/scenario/world"]), (["query"], [f"{p}/scenario/{me}", f"{p}/scenario/*"])])
+    # outside followers: read the telemetry, the statuses and the tokens; declare their own token
+    # under observer/ (up --wait-for); put, answer or query nothing
+    role(OBSERVER,
+         ingress=[(["declare_subscriber"], [f"{p}/telemetry", f"{p}/status"]),
+                  (["declare_liveliness_subscriber", "liveliness_query"], [f"{p}/alive/**"]),
+                  (["liveliness_token"], [f"{p}/observer/*"])],
+         egress=[(["put"], [f"{p}/telemetry", f"{p}/status"]), (["liveliness_token"], [f"{p}/alive/**"])])
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -383,7 +396,7 @@ def permissions_problems(directory: Path) -> list[str]:
         mode = stat.S_IMODE(f.stat().st_mode)
         if f.is_dir() and mode & 0o077:
             out.append(f"{f}: directory mode {mode:o}")
-        elif f.name in ("key.pem", "password", "users") and mode & 0o077:
+        elif f.name in SECRET_FILES and mode & 0o077:
             out.append(f"{f}: mode {mode:o}")
     return out
 
@@ -409,7 +422,7 @@ def role_endpoints(ep: Endpoints, path: Path | str, role: str, run_id: str | Non
     return replace(ep, secure=str(creds.directory))
 
 
-SECRET_FILES = ("key.pem", "password", "users")
+SECRET_FILES = ("key.pem", "password", "users", RUN_KEY)
 
 
 def drop_secrets(directory: Path) -> None:

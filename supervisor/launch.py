@@ -21,12 +21,12 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import numpy as np
 import zenoh
 
-from licm_swarm import launcher, seal, secure, wire
+from licm_swarm import auth, launcher, seal, secure, wire
 from licm_swarm.agent.node import asked_tuning
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
@@ -48,6 +48,8 @@ TOPOLOGIES = ("auto", "peer", "router")
 # 166-199 vs 173-182, 1.3 vs 0.9 s; N = 48: 86-91 vs 81-84, 3.7 vs 1.5-1.9 s; N = 64: 52-90 vs
 # 62-115, 5.8 vs 1.2-1.6 s; N = 100: the mesh (N^2 / 2 connections) aborts in start-up
 ROUTER_FROM = 48
+# an exited agent's own token goes with its session's link; one still up after this long is someone else's
+TOKEN_GRACE_S = 0.3
 
 
 def choose_topology(topology: str, n: int) -> str:
@@ -108,6 +110,7 @@ class UpOptions:
     secure: bool = False  # up --secure: TLS, mTLS, user/password; the hub is the router holding the access rules
     secure_dir: Path | None = None  # up --secure: these credentials (default: made fresh in the run directory)
     view: Any = None  # up --view: a licm_swarm.view.live.LiveView, handed every tick's telemetry (never waited for)
+    key: bytes | None = field(default=None, repr=False)  # supervise: the run key from its key file (up makes one)
 
 
 @dataclass
@@ -118,7 +121,8 @@ class Watch:
     tokens: set[str] = field(default_factory=set)
 
 
-def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, grace: float = 1.0) -> None:
+def stop_children(children: list[Child], session: zenoh.Session | None, keys: wire.Keys, run_auth: auth.Auth,
+                  grace: float = 1.0) -> None:
     """Ask politely (ctl stop), then SIGTERM, then SIGKILL; returns when every child is reaped."""
     for c in children:
         if c.popen.poll() is None:
@@ -128,7 +132,7 @@ def stop_children(children: list[Child], session: zenoh.Session | None, keys: wi
                 pass
     if session is not None:
         try:
-            session.put(keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
+            auth.put(session, run_auth, keys.ctl, wire.encode(wire.CtlMsg(cmd="stop", reason="supervisor stopping")))
         except zenoh.ZError:
             pass
     stop_processes([c.popen for c in children], [(None, grace), (signal.SIGTERM, grace), (signal.SIGKILL, 5.0)])
@@ -143,6 +147,8 @@ class Supervisor:
         self.echo = echo
         self.run_id = options.run_id or secrets.token_hex(6)
         self.keys = wire.Keys(self.run_id)
+        # the run key: made here for the roles up starts (handed over through the launcher's pipe), or supervise's key file
+        self.auth = auth.Auth(options.key if options.key is not None else auth.new_key())
         self.run_dir = Path(out) if out is not None else default_run_dir(scenario.name)
         self.form = Formation.from_scenario(scenario)
         self.children: list[Child] = []
@@ -150,6 +156,12 @@ class Supervisor:
         self.watch = Watch()
         self.intake = Intake(self.keys, self.form.n, scenario.stop.k_max, scenario.faults)  # checks and counts what comes in
         self.last_telemetry: Telemetry | None = None
+        self._tel_times: tuple[float, float, int, int] | None = None  # (first, last) arrival, (first, last) tick
+        self._session: zenoh.Session | None = None
+        self._ctl_seq = 0  # ctl down / up sent so far (a receiver takes only newer ones)
+        self._exited: dict[int, float] = {}  # agent -> when the OS said its process ended (until a restart)
+        self._forged: set[int] = set()  # agents whose exited process still had a token: reported once
+        self._bad_tokens: set[str] = set()  # tokens of no role of the run that are up (counted when they appeared)
         self.first_tick_s: float | None = None
         self.command_first_tick_s: float | None = None  # the same, from the start of this process
         self.hub = ""
@@ -169,14 +181,20 @@ class Supervisor:
         assert self.launcher is not None  # started by run() for every run that launches its roles
         log_path = log_dir / f"{name}.log"
         try:
-            return Child(name, self.launcher.spawn(name, module, args, log_path), log_path, agent_id)
+            assert self.auth.key is not None
+            return Child(name, self.launcher.spawn(name, module, args, log_path, env={auth.ENV_KEY: self.auth.key.hex()}), log_path,
+                         agent_id)
         except LauncherGone as exc:
             raise RunAborted(str(exc)) from None
 
     # -- callbacks (tiny: they only queue) ---------------------------------------------------------
     def _on_sample(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
-            self.watch.inbox.put((kind, sample.payload.to_bytes()))
+            payload = sample.payload.to_bytes()
+            if self.auth.verify(str(sample.key_expr), payload, sample.attachment):
+                self.watch.inbox.put((kind, payload))
+            else:  # not from a role of the run: counted by the main loop, never recorded
+                self.watch.inbox.put(("unauthenticated", b""))
 
         return callback
 
@@ -212,6 +230,56 @@ class Supervisor:
         self.children.append(child)
         self.agents[agent] = child
         self._write_processes()
+        self._exited.pop(agent, None)
+        self._ctl("up", agent)  # membership follows its token again
+
+    def _ctl(self, cmd: Literal["down", "up"], agent: int) -> None:
+        if self._session is not None:
+            self._ctl_seq += 1
+            try:
+                auth.put(self._session, self.auth, self.keys.ctl, wire.encode_ctl(cmd, agent=agent, seq=self._ctl_seq))
+            except zenoh.ZError:
+                pass
+
+    def _os_exits(self) -> None:
+        """Agents whose process ended, as the OS says (the launcher reaps them): an ``agent_down``
+        by ``os`` and a ``ctl down`` to the world and the agents, whatever liveliness tokens say;
+        a token that stays up (or comes up) under the key of an exited agent is a forged one."""
+        now = time.monotonic()
+        for a, child in self.agents.items():
+            if a not in self._exited and child.popen.poll() is not None:
+                self._exited[a] = now
+                self._detected("agent_down", "os", {"agent": a, "wall": time.time()})
+                self._ctl("down", a)
+        for a, since in self._exited.items():
+            if a not in self._forged and now - since > TOKEN_GRACE_S and self.keys.alive_agent(a) in self.watch.tokens:
+                self._forged_token(a)
+
+    def _last_token_check(self) -> None:
+        """At the end of the run: a token still up under the key of an agent that exited, once the
+        grace its own token needed to go has passed, is a forged one (a short run ends sooner)."""
+        end = time.monotonic() + TOKEN_GRACE_S
+        while time.monotonic() < end and any(self.keys.alive_agent(a) in self.watch.tokens for a in self._exited if a not in self._forged):
+            time.sleep(0.02)
+        self._os_exits()
+        for a in self._exited:
+            if a not in self._forged and self.keys.alive_agent(a) in self.watch.tokens:
+                self._forged_token(a)
+
+    def _count_token(self, key: str, up: bool) -> None:
+        """A token of no role of the run is ``bad_key``, counted once each time it appears (a
+        sample delivered twice, from the history and live, counts once), before or during the run."""
+        if not up:
+            self._bad_tokens.discard(key)
+        elif key not in self._bad_tokens and self.intake.token(key, False) is None and key != self.keys.alive_world:
+            self._bad_tokens.add(key)
+            self.intake.rejects["bad_key"] += 1
+
+    def _forged_token(self, agent: int) -> None:
+        self._forged.add(agent)
+        self.intake.rejects["forged_token"] += 1
+        self._log("forged_token", self.writer.last_tick or 0 if self.writer is not None else 0, agent=agent, by="supervisor",
+                  key=self.keys.alive_agent(agent))
 
     # -- the run -----------------------------------------------------------------------------------
     def _open_network(self) -> tuple[zenoh.Session, Endpoints]:
@@ -249,8 +317,10 @@ class Supervisor:
         self.hub = f"tls/{host}:{free_port(host)}"  # the router's certificate names the host (and localhost)
         outside = tuple(_bind_free_port(e) for e in self.options.listen)
         if outside:
-            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with credentials from {creds} "
-                 f"(Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**")
+            barrier = (f"; the first tick waits for {self.options.wait_for} liveliness token(s) under {self.keys.prefix}/observer/*"
+                       if self.options.wait_for else "")
+            _err(f"licm-swarm up: outside sessions attach at {', '.join(outside)} with the read-only credentials "
+                 f"{creds / secure.OBSERVER} (Zenoh client mode, TLS); run id {self.run_id}, keys {self.keys.prefix}/**{barrier}")
         hub_ep = Endpoints(mode="router", listen=(self.hub, *outside), connect=self.options.connect, secure=str(router.directory))
         return open_session(hub_ep), Endpoints(mode="client", connect=(self.hub,), secure=str(creds))
 
@@ -319,7 +389,12 @@ class Supervisor:
             self._wait_for_tokens()
             if attach:  # roles started elsewhere loaded their own scenario: the same as this one?
                 mine = seal.ScenarioSeal.of(self.scenario, "supervisor")
-                problems = seal.check(session, self.keys.prefix, mine, ["world", *(f"agent-{i}" for i in range(1, n + 1))])
+                attacks: list[str] = []
+                problems = seal.check(session, self.keys.prefix, mine, ["world", *(f"agent-{i}" for i in range(1, n + 1))], self.auth,
+                                      attacks=attacks)
+                for line in attacks:  # someone answered for a role: said and counted, never blamed on the role
+                    self.intake.rejects["unauthenticated"] += 1
+                    _err(f"licm-swarm supervise: seal query: {line}")
                 if problems:
                     raise ScenarioMismatch(problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
             self._wait_for_observers(writer)
@@ -329,6 +404,8 @@ class Supervisor:
                 self.echo(f"licm-swarm supervise: the world and {n} agents are up; starting the run, recording to {self.run_dir}")
             writer.event("all_up", 0, seconds=round(time.monotonic() - t_up, 3))
             reason, status = self._record(session, writer, links, t_up)
+            if self.agents:
+                self._last_token_check()
         except Interrupted as exc:
             reason = f"interrupted ({exc})"
             _err(f"licm-swarm: {reason}; stopping {len(self.children)} processes")
@@ -349,7 +426,7 @@ class Supervisor:
             for s in stopping_signals:
                 signal.signal(s, signal.SIG_IGN)  # a second signal must not lose the results
             self.faults.resume_all()
-            stop_children(self.children, session, self.keys)
+            stop_children(self.children, session, self.keys, self.auth)
             if self.launcher is not None:
                 self.launcher.close()
             if session is not None:
@@ -372,33 +449,42 @@ class Supervisor:
         n = self.form.n
         settle_heap()
         start = wire.encode(wire.CtlMsg(cmd="start"))
-        session.put(self.keys.ctl, start)
+        auth.put(session, self.auth, self.keys.ctl, start)
         last_start = time.monotonic()
         clock = self.scenario.clock
         progress = Progress(self.echo, n, self.options.progress,
                             every_ticks=max(1, round(2.0 * clock.rate_hz)) if clock.mode == "realtime" else 100)
         final_tick, reason, status = None, "unknown", {}
         world_gone_at = None
+        self._session = session
         up_now = set(self.watch.tokens)  # the tokens up as the run starts (the callbacks keep watch.tokens)
         try:
             while True:
                 if world_gone_at is not None and time.monotonic() - world_gone_at > 2.0:
                     raise RunAborted("the world's liveliness token went away")
                 self.faults.poll(writer.last_tick)
+                if self.agents:
+                    self._os_exits()
                 try:
                     kind, payload = self.watch.inbox.get(timeout=0.1)
                 except queue.Empty:
                     writer.flush()  # no tick for 0.1 s (a frozen agent, the end): the pending batch goes to disk now
                     self._check_children()
                     if self.last_telemetry is None and time.monotonic() - last_start > 0.5:
-                        session.put(self.keys.ctl, start)  # a start lost before the world listened
+                        auth.put(session, self.auth, self.keys.ctl, start)  # a start lost before the world listened
                         last_start = time.monotonic()
                     continue
-                if kind == "telemetry":
+                if kind == "unauthenticated":
+                    self.intake.rejects["unauthenticated"] += 1
+                elif kind == "telemetry":
                     ticks = self.intake.telemetry_message(payload)  # one or more ticks, in order
                     if ticks and self.first_tick_s is None:
                         self.first_tick_s = time.monotonic() - t_up
                         self.command_first_tick_s = process_age_s()
+                    if ticks:
+                        now = time.monotonic()
+                        first = self._tel_times or (now, now, ticks[0].record.tick, 0)
+                        self._tel_times = (first[0], now, first[2], ticks[-1].record.tick)
                     for tel in ticks:
                         writer.record(tel.record)
                         links.add(tel)
@@ -409,7 +495,9 @@ class Supervisor:
                             writer.event("late", tel.record.tick, agent=a)
                         progress.update(tel, self.form, links)
                         if self.faults.pending:  # (nothing to do without process faults)
+                            # the leader's index from authenticated telemetry: only the world's own frames get here
                             self.faults.on_tick(tel.record.tick, tel.record.leader + 1)
+                            self._os_exits()
                     if final_tick is not None and ticks and ticks[-1].record.tick >= final_tick:
                         break
                 elif kind == "status":
@@ -434,12 +522,15 @@ class Supervisor:
                         self.faults.restart_now(extra["rejoin"], held if isinstance(held, int) else writer.last_tick or 0)
                 elif kind == "token":
                     event = json.loads(payload)
+                    self._count_token(event["key"], event["up"])
                     # membership changes only: a token's arrival still queued from the start-up, or a
                     # liveliness sample delivered twice (history and live), is not an agent coming up
                     if (event["key"] in up_now) == event["up"]:
                         continue
                     (up_now.add if event["up"] else up_now.discard)(event["key"])
-                    agent = self.intake.token(event["key"], event["up"])
+                    agent = self.keys.parse_alive_agent(event["key"], n)
+                    if agent is not None and event["up"] and agent in self._exited and agent not in self._forged:
+                        self._forged_token(agent)  # its process is gone (the OS says so): this token is someone else's
                     if agent is not None:
                         self._detected("agent_up" if event["up"] else "agent_down", "supervisor", {"agent": agent, "wall": event["wall"]})
                     elif event["key"] == self.keys.alive_world and not event["up"] and world_gone_at is None:
@@ -481,6 +572,37 @@ class Supervisor:
                 self._log("graph_repair", tick, agent=i + 1, neighbours=[j + 1 for j in now],
                           formation=[j + 1 for j in self.form.neighbours[i]])
 
+    def _verdict(self, reason: str, status: dict) -> Callable[[dict[str, Any]], tuple[bool, str, list[dict[str, Any]]]]:
+        """The report's verdict, derived from the record and cross-checked with the world's
+        authenticated end of run (``status``): a claim the record does not bear out is a
+        ``disagreement`` event, and the record's reading is written."""
+
+        def check(derived: dict[str, Any]) -> tuple[bool, str, list[dict[str, Any]]]:
+            notes: list[dict[str, Any]] = []
+            verdict = reason
+            last, k_max = derived.get("ticks", 0), self.scenario.stop.k_max
+            if reason == "arrived" and not derived.get("arrived"):
+                notes.append({"field": "reason", "world": reason, "record": "not arrived at its last tick", "tick": last})
+                verdict = "k_max" if last >= k_max else "unconfirmed: the world said arrived"
+            elif reason == "k_max" and last < k_max:
+                notes.append({"field": "reason", "world": reason, "record": f"last tick {last} < k_max {k_max}"})
+                verdict = "unconfirmed: the world said k_max"
+            said = status.get("ticks")
+            if isinstance(said, int) and said != last:
+                notes.append({"field": "ticks", "world": said, "record": last})
+            tel = self.last_telemetry
+            if tel is not None:
+                for field_, total, seen in (("world_rejects", _count(status.get("world_rejects")), tel.world_rejects),
+                                            ("agent_rejects", sum(_count(v) for v in (status.get("agent_rejects") or {}).values())
+                                             if isinstance(status.get("agent_rejects"), dict) else 0, tel.agent_rejects)):
+                    if status and total < seen:  # counters only grow: the end of run cannot hold fewer than a tick before it
+                        notes.append({"field": field_, "world": total, "record": f"{seen} in the telemetry of tick {tel.record.tick}"})
+            for note in notes:
+                _err(f"licm-swarm: disagreement: {note['field']}: the world said {note['world']!r}, the record {note['record']!r}")
+            return is_complete(verdict), verdict, notes
+
+        return check
+
     def _finish(self, writer: RunWriter, links: LinkStats, reason: str, status: dict) -> int:
         n = self.form.n
         complete = is_complete(reason)
@@ -516,7 +638,14 @@ class Supervisor:
         }
         if self.options.secure or (self.options.attach is not None and self.options.attach.secure):
             extra["secure"] = True  # (only then: the metrics of a plain run are as they were)
-        metrics = writer.close(complete, reason, extra)
+        rate, seen_rate = status.get("ticks_per_s"), self._seen_rate()
+        if seen_rate is not None:
+            extra["supervisor_ticks_per_s"] = seen_rate  # what the record's arrival times say, beside the world's own figure
+            if isinstance(rate, (int, float)) and rate > 3 * seen_rate + 50:
+                writer.event("disagreement", writer.last_tick or 0, field="ticks_per_s", world=rate, record=seen_rate)
+                world_block: dict[str, Any] = extra["world"]  # type: ignore[assignment]  # the dict built above
+                world_block["ticks_per_s"] = seen_rate
+        metrics = writer.close(complete, reason, extra, check=self._verdict(reason, status))
         if complete and self.options.plots:
             from licm_swarm.supervisor import plots
 
@@ -526,6 +655,13 @@ class Supervisor:
             self.echo(f"not arrived: {verdict(metrics)}")
         self.echo(f"run directory: {self.run_dir}")
         return exit_code(metrics)
+
+    def _seen_rate(self) -> float | None:
+        """Ticks per second as the supervisor received them (first to last telemetry), or None for a run too short to say."""
+        span = self._tel_times
+        if span is None or span[1] - span[0] < 0.05 or span[3] <= span[2]:
+            return None
+        return round((span[3] - span[2]) / (span[1] - span[0]), 1)
 
     def _write_processes(self) -> None:
         data = {"supervisor": os.getpid(), "run_id": self.run_id, "hub": self.hub, "topology": self.topology,
@@ -583,9 +719,14 @@ class Supervisor:
                                        f"on run id {self.run_id!r} (same --run-id and scenario on every role?)")
                 raise RunAborted(f"startup timed out after {self.options.startup_timeout:g} s; missing {missing}")
             try:
-                self.watch.inbox.get(timeout=0.05)
+                kind, payload = self.watch.inbox.get(timeout=0.05)
             except queue.Empty:
-                pass
+                continue
+            if kind == "unauthenticated":  # (the rest, before the start, is no tick of the run)
+                self.intake.rejects["unauthenticated"] += 1
+            elif kind == "token":  # a token of no agent of the run is counted before the start too
+                event = json.loads(payload)
+                self._count_token(event["key"], event["up"])
 
 
 class Progress:
@@ -681,6 +822,11 @@ def _bind_free_port(endpoint: str) -> str:
     if proto in ("tcp", "udp", "tls") and port == "0" and host:
         return f"{proto}/{host}:{free_port(host.strip('[]'))}" + (sep + tail if sep else "")
     return endpoint
+
+
+def _count(value: Any) -> int:
+    """The total of a reject-count map from the network (0 for anything malformed)."""
+    return sum(counts_by_reason(value).values())
 
 
 def _err(line: str) -> None:
