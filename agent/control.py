@@ -18,7 +18,7 @@ Two laws share these terms (``LawParams.law``):
 
 - ``"paper"``: the paper's equations literally, one saturation of the summed command;
 - ``"licm"`` (default): the same terms with three departures that keep the formation in shape on
-  the way (each measured in the README): the leader's goal term is bounded to ``leader_speed``
+  the way (each measured in docs/law.md and docs/graphs.md): the leader's goal term is bounded to ``leader_speed``
   *before* its neighbour term ``kappa c_N`` is added, so the leader really waits for its
   neighbours and the followers keep spare speed; followers add the mean velocity of their
   neighbours, estimated from consecutive received broadcasts (velocity feed-forward, the classic

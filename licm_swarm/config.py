@@ -149,7 +149,7 @@ class EnvironmentConfig(_Section):
     target: Point = Field(description="The leader's target q_t.")
 
 
-# Gains the paper leaves open, per law: what each law was tuned with (README, "The control law").
+# Gains the paper leaves open, per law: what each law was tuned with (docs/law.md).
 # A scenario that does not set them gets its law's values (see Scenario._law_defaults).
 LAW_GAINS: dict[str, dict[str, float]] = {"licm": {"epsilon": 0.4, "kappa": 0.4}, "paper": {"epsilon": 0.2, "kappa": 0.05}}
 # The bound on gain x degree x dt that keeps each law's consensus step inside the unit circle on any

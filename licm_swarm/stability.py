@@ -178,12 +178,13 @@ def _ids(ids: list[int]) -> str:
 def warnings(scenario: Scenario, rep: GraphReport | None = None) -> list[str]:
     """One line per way the formation graph or the gains keep the formation from forming or settling."""
     rep = report(scenario) if rep is None else rep
+    graph = "agents.edges" if scenario.agents.edges is not None else "agents.adjacency"  # the key the user wrote
     out = []
     if rep.isolated:
-        out.append(f"warning: agents.adjacency: agent{'s' if len(rep.isolated) > 1 else ''} {_ids(rep.isolated)} "
+        out.append(f"warning: {graph}: agent{'s' if len(rep.isolated) > 1 else ''} {_ids(rep.isolated)} "
                    "have no formation neighbours: nothing pulls them to their places")
     if rep.unreached:
-        out.append(f"warning: agents.adjacency: agent{'s' if len(rep.unreached) > 1 else ''} {_ids(rep.unreached)} "
+        out.append(f"warning: {graph}: agent{'s' if len(rep.unreached) > 1 else ''} {_ids(rep.unreached)} "
                    "are linked to the leader by no chain of neighbours (the graph is not connected): they cannot follow it")
     blocked = blocked_places(scenario)
     if blocked:

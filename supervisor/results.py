@@ -1,6 +1,6 @@
 """Run directories: the resolved scenario, the trajectory, events and metrics, written as the run goes.
 
-Layout of a run directory (documented in README.md, "Results"):
+Layout of a run directory (documented in docs/results.md):
 
 - ``scenario.json``   the resolved scenario (loadable with ``--config``-equivalent ``load_json``)
 - ``trajectory.csv``  one row per agent per tick, streamed: ``tick, agent, x, y, ux, uy, heading,

@@ -169,8 +169,8 @@ def test_hexagon_with_loss_still_arrives_and_with_delay_under_the_paper_law(run_
     m = metrics(out)
     assert m["arrived"] and m["collisions"] == 0 and m["formation_error_max"] <= 0.05
     assert 0.2 < m["injected_loss"] / m["sent"] < 0.4
-    # ... loss and delay together keep its formation ringing at the end (README, "Under loss and
-    # delay"); the paper's law, whose leader never waits, still arrives there
+    # ... and the paper's law, whose leader never waits, arrives under loss and delay together too
+    # (the default law there: test_loss_and_delay_together_settle_at_the_target)
     out = tmp_path / "lossy-delayed-paper"
     code, text = up(run_cli, out, "--shape", "hexagon", "--loss", "0.3", "--delay", "2", "--set", "control.law=paper")
     assert code == 0, text

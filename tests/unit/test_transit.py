@@ -43,7 +43,7 @@ def test_the_default_law_keeps_the_formation_in_transit(runs, shape):
 @pytest.mark.parametrize("shape, arrival", [("triangle", 291), ("square", 290), ("hexagon", 357)])
 def test_the_paper_law_reproduces_its_behaviour_and_the_transit_metric_shows_it(runs, shape, arrival):
     m, _ = runs["paper", shape]
-    # the figures of the law before the licm departures (README, "The control law")
+    # the figures of the law before the licm departures (docs/law.md)
     assert m["arrived"] and m["ticks"] == arrival
     assert m["formation_error_max"] <= 0.05  # the final error looks perfect ...
     assert m["transit_formation_error_max"] > 0.6  # ... the transit error does not
