@@ -47,7 +47,7 @@ if TYPE_CHECKING:  # the law takes the scenario's numbers; it imports nothing of
 
 FloatArray = np.ndarray
 
-LAWS = ("licm", "paper")
+LAWS = ("licm", "paper")  # the built-in laws; agent/laws.py registers them with any others
 
 
 @dataclass(frozen=True)
@@ -94,8 +94,8 @@ class LawParams:
             raise ValueError("srm_window, srm_hold and srm_stall_window must be >= 1")
         if not (self.srm_stall_distance >= 0 and self.srm_stall_goal_force >= 0):
             raise ValueError("srm_stall_distance and srm_stall_goal_force must be >= 0")
-        if self.law not in LAWS:
-            raise ValueError(f"law must be one of {', '.join(LAWS)}, got {self.law!r}")
+        if not self.law:  # which laws exist is the registry's business (agent/laws.py)
+            raise ValueError("law must be named")
         if not 0 <= self.step_bound < 2 or not self.dt > 0:
             raise ValueError(f"step_bound must be in [0, 2) and dt > 0, got {self.step_bound}, {self.dt}")
         if not self.leader_speed > 0 or self.velocity_window < 0 or not 0 <= self.feedforward_gain <= 1:
@@ -344,6 +344,8 @@ class ControlInputs:
         feed-forward), rows ordered by (owner, id); neighbours without an estimate have no row.
     degree : (B,) number of formation neighbours of each agent (heard or not): the consensus
         gains' degree bound (:meth:`LawParams.consensus_gain`); None: no agent's gain is capped.
+    nbr_id, agent_id : (E,), (P,) the 0-based id of the other agent of each row (the engine fills
+        them; the built-in laws do not read them).
     """
 
     q: FloatArray
@@ -359,6 +361,9 @@ class ControlInputs:
     vel_owner: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     vel: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     degree: np.ndarray | None = None
+    # ids (0-based) of the other end of each nbr / agent row: what plugin laws are told (agent/laws.py)
+    nbr_id: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    agent_id: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 def consensus_gains(inputs: ControlInputs, params: LawParams) -> tuple[np.ndarray, np.ndarray]:

@@ -2,8 +2,9 @@
 
 It answers the world's message of every tick, ``rx(k)`` (its own pose from localisation, the
 obstacles it senses and the pose broadcasts the radio delivered): it updates its neighbour table,
-computes its command with :func:`licm_swarm.agent.control.one_agent_command` (the control law
-for one agent in plain floats, bit-identical to the batch path the engine uses) and publishes
+computes its command with the scenario's law in its per-agent form (:mod:`licm_swarm.agent.laws`;
+the built-in laws: :func:`licm_swarm.agent.control.one_agent_command`, in plain floats and
+bit-identical to the batch path the engine uses) and publishes
 ``cmd(k)``: the receipt of ``rx(k)`` (the rows it refused, normally none), and its pose broadcast
 for tick ``k + 1`` - the pose the command leads to, by the world's own integration function.
 Tick 0 starts with ``state(0)``, answered by the first broadcast ``pose(0)``.
@@ -25,12 +26,13 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Mapping, NamedTuple
+from typing import Callable, Mapping
 
 import zenoh
 
 from licm_swarm import logs, seal, secure, wire
-from licm_swarm.agent.control import LawParams, SrmOne, one_agent_command, velocity_estimate
+from licm_swarm.agent import laws
+from licm_swarm.agent.control import LawParams, velocity_estimate
 from licm_swarm.config import ConfigError, Scenario, load_json
 from licm_swarm.formation import Formation
 from licm_swarm.proc import become_supervised_child, settle_heap
@@ -40,16 +42,20 @@ from licm_swarm.zsession import AccessRefused, Endpoints, closing, open_session
 log = logging.getLogger("licm_swarm.agent")
 
 
-class AgentInputs(NamedTuple):
-    """The arguments of :func:`one_agent_command` before the SRM state and the gains."""
+AgentInputs = laws.AgentView  # what the law is given (the earlier name of the same thing)
 
-    q: tuple[float, float]
-    is_leader: bool
-    target: tuple[float, float]
-    nbr: list[tuple[float, float, float, float]]  # (x_j, y_j, dx_j - dx_i, dy_j - dy_i)
-    obstacles: list[tuple[float, float]]
-    agents: list[tuple[float, float]]
-    velocities: list[tuple[float, float]]  # estimated velocity of the consensus neighbours that have one
+# the exit code of an agent process whose law misbehaved: the supervisor ends the run aborted
+LAW_FAILED_EXIT = 4
+
+
+def _exit_on_law_failure(failure: laws.LawFailure) -> None:
+    """The agent process's answer to a law that misbehaved: one line in its log, and out with
+    :data:`LAW_FAILED_EXIT` at once (no command is sent for a tick the law could not answer; the
+    supervisor sees the exit and ends the run aborted, naming the agent and the law)."""
+    log.error("%s", failure)
+    for handler in logging.getLogger("licm_swarm").handlers:
+        handler.flush()
+    os._exit(LAW_FAILED_EXIT)
 
 
 class AgentBrain:
@@ -79,7 +85,12 @@ class AgentBrain:
         # consensus neighbour -> its received broadcasts (tick, x, y), ascending, within the velocity window
         self.history: dict[int, list[tuple[int, float, float]]] = {}
         self.window = self.params.velocity_window if self.params.feedforward else 0
-        self.srm = SrmOne()
+        control = scenario.control
+        self.law_name = control.law
+        self.law = laws.build(control.law, control.params, self.params)
+        self.state = self.law.initial_state(agent_id)
+        self.on_law_failure: Callable[[laws.LawFailure], None] = _exit_on_law_failure
+        self.offset = (float(form.offsets[self.i][0]), float(form.offsets[self.i][1]))
         self.tick = -1
         self.answered = -1  # last tick this agent sent a command for
         self.dt = scenario.limits.dt
@@ -99,6 +110,7 @@ class AgentBrain:
 
     def _set_neighbours(self, neighbours: tuple[int, ...]) -> None:
         self.neighbours = [int(j) for j in neighbours]
+        self.adjacency = tuple(j + 1 for j in self.neighbours)
         self.offset_diff = {}
         for j in self.neighbours:
             dx, dy = (self.form.offsets[j] - self.form.offsets[self.i]).tolist()
@@ -157,9 +169,12 @@ class AgentBrain:
                 lag[j] = tick - k
             if j in remember:
                 self._remember(j, k, x, y)
-        inputs = self.inputs()
-        out = one_agent_command(*inputs[:6], self.srm, self.params, inputs.velocities, len(self.neighbours))
-        self.srm = out.srm
+        try:
+            out = laws.call(self.law, self.law_name, self.inputs(), self.state)
+        except laws.LawFailure as failure:
+            self.on_law_failure(failure)
+            return None
+        self.state = out.state
         ux, uy = out.u
         after = physics.step_one(msg.q[0], msg.q[1], ux, uy, self.dt, self.params.v_max)
         self.seq += 1
@@ -181,21 +196,25 @@ class AgentBrain:
         while h[0][0] < newest - self.window:
             del h[0]
 
-    def inputs(self) -> AgentInputs:
-        """What this agent knows now; rows ordered by sender id, as the batch path orders them."""
+    def inputs(self) -> laws.AgentView:
+        """What this agent knows now, as its law is given it; rows ordered by sender id, as the
+        batch path orders them."""
         oldest = self.tick - self.stale_after
         fresh = {j: v for j, v in self.table.items() if v[0] >= oldest}  # sender -> (tick, seq, q)
-        others = [fresh[j][2] for j in sorted(fresh)]
+        heard = sorted(fresh)
+        others = [fresh[j][2] for j in heard]
         leads = self.leader() == self.i
         # licm: the leader waits only for the neighbours it hears now (an old pose looks like lag)
         current = leads and self.params.law == "licm"
-        nbr, velocities = [], []
+        nbr, velocities, nbr_ids, nbr_ticks = [], [], [], []
         for j in self.neighbours:
             if j not in fresh:
                 continue
             k, _, (x, y) = fresh[j]
             if current and k < self.tick:
                 continue
+            nbr_ids.append(j + 1)
+            nbr_ticks.append(k)
             v = velocity_estimate(self.history[j], self.window, self.dt) if j in self.history else None
             if v is not None and self.hold_delayed and k < self.tick and self.lag.get(j, 0) > 0:
                 # a neighbour heard through a delay is taken as heard: neither moved on by its velocity
@@ -207,7 +226,9 @@ class AgentBrain:
                     age = self.tick - k
                     x, y = x + (age * self.dt) * v[0], y + (age * self.dt) * v[1]
             nbr.append((x, y) + self.offset_diff[j])
-        return AgentInputs(self.q, leads, self.target, nbr, self.obs, others, velocities)
+        return laws.AgentView(self.id, self.tick, self.q, leads, self.target, nbr, nbr_ids, nbr_ticks, self.obs, others,
+                              [j + 1 for j in heard], velocities, len(self.neighbours), self.offset,
+                              self.adjacency)
 
 
 class AgentNode:

@@ -125,6 +125,18 @@ def validate(
     _warn(scenario)
 
 
+@app.command()
+def laws() -> None:
+    """List the control laws available here, one line each (control.law = NAME; docs/laws.md)."""
+    from licm_swarm.agent.laws import available
+
+    rows = available()
+    width = max(len(name) for name, _ in rows)
+    for name, summary in rows:
+        typer.echo(f"{name.ljust(width)}  {summary}")
+    typer.echo("(or any package.module:Name whose class derives from licm_swarm.agent.laws.Law)")
+
+
 def _warn(scenario: Scenario) -> None:
     """Say, before a run, what in the scenario keeps it from working (stderr; the run still goes)."""
     from licm_swarm.supervisor.results import scenario_warnings

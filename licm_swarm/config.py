@@ -140,10 +140,19 @@ LAW_STEP_BOUND: dict[str, float] = {"licm": 0.8, "paper": 0.0}
 class ControlConfig(_Section):
     """Which control law the agents run, and the parameters of the default law's departures."""
 
-    law: Literal["licm", "paper"] = Field(
+    law: str = Field(
         "licm",
-        description="'licm' (default: bounded leader goal, neighbour-velocity feed-forward, goal clear of bodies) "
-        "or 'paper' (eq. 13/15/16 literally, one saturation of the summed command).",
+        min_length=1,
+        max_length=300,
+        description="'licm' (default: bounded leader goal, neighbour-velocity feed-forward, goal clear of bodies), "
+        "'paper' (eq. 13/15/16 literally, one saturation of the summed command), a law an installed package "
+        "registers (entry-point group licm_swarm.laws; `licm-swarm laws` lists them) or 'package.module:Name' "
+        "(docs/laws.md).",
+    )
+    params: dict[str, Any] = Field(
+        default_factory=dict,
+        description="The law's own parameters ([control.params]), validated by its Params model; recorded with "
+        "their defaults filled in. The built-in laws take none (their parameters are the sections below).",
     )
     leader_speed: float = Field(
         0.06, gt=0, le=1e3, description="licm: bound on the leader's goal term, below v_max so followers keep spare speed."
@@ -164,6 +173,18 @@ class ControlConfig(_Section):
         description="licm: weight of the neighbours' mean velocity in a follower's command (0: no feed-forward); "
         "below 1 so that delayed copies of each other's velocity die out instead of ringing.",
     )
+
+
+    @model_validator(mode="after")
+    def _check_law(self) -> ControlConfig:
+        """The law exists and takes these parameters (imported here: a bad name fails before anything starts)."""
+        from licm_swarm.agent.laws import LawError, validate_params
+
+        try:
+            params = validate_params(self.law, self.params)
+        except LawError as exc:
+            raise ValueError(str(exc)) from None
+        return self if params == self.params else self.model_copy(update={"params": params})
 
 
 class GainsConfig(_Section):

@@ -1,7 +1,9 @@
 """The in-process engine: all agents in one process, vectorised, with the ideal channel.
 
-It calls the very control-law function that agent processes call one at a time
-(:func:`licm_swarm.agent.control.licm_commands`), with the information an agent would have
+It calls the scenario's law (:mod:`licm_swarm.agent.laws`): its batched form once for all agents
+when it has one (the built-in laws: :func:`licm_swarm.agent.control.licm_commands`, bit-identical
+to the per-agent form agent processes call), else its per-agent form agent by agent, with the
+information an agent would have
 under the ideal channel of the emulator: at tick ``k`` every live agent within ``rho_com`` has
 delivered its tick-``k`` pose, and the world reports the obstacles within ``sensing_range``.
 Rows are ordered by (agent, other id) as in an agent process, so the lockstep emulator and this
@@ -18,7 +20,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from licm_swarm import geometry
-from licm_swarm.agent.control import ControlInputs, LawParams, SrmState, licm_commands
+from licm_swarm.agent import laws
+from licm_swarm.agent.control import ControlInputs, LawParams
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import leader_goal, stop_reached, stop_rule, update_heading
@@ -80,11 +83,16 @@ def ideal_inputs(
     obstacle_tree: cKDTree | None,
     history: VelocityHistory | None = None,
     dt: float = 1.0,
+    everything: bool = False,
 ) -> ControlInputs:
     """Control inputs of all N agents at one tick under the ideal channel.
 
     With ``history`` (the ``licm`` law) this tick's deliveries are pushed onto it and the
-    neighbours' velocity estimates are added, as an agent process estimates them."""
+    neighbours' velocity estimates are added, as an agent process estimates them.  The other
+    agents and obstacles are those the repulsion can reach (``rho_a``, ``rho_m``: the built-in
+    laws' sums are the same with or without the rest); with ``everything`` every agent within
+    radio range and every obstacle within sensing range, as an agent process is given them
+    (a plugin law may use what lies beyond the built-in reach)."""
     n = form.n
     # consensus: graph edges whose ends are both alive and within radio range
     ei, ej = form.edge_i, form.edge_j
@@ -98,7 +106,8 @@ def ideal_inputs(
         vel_owner = ei[has]
     # collision avoidance: every other live agent within rho_a (and within radio range)
     if n > 1:
-        pairs = cKDTree(q).query_pairs(min(params.rho_a, rho_com) * _QUERY_SLACK, output_type="ndarray")
+        reach = rho_com if everything else min(params.rho_a, rho_com)
+        pairs = cKDTree(q).query_pairs(reach * _QUERY_SLACK, output_type="ndarray")
     else:
         pairs = np.zeros((0, 2), dtype=np.int64)
     ai = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.int64)
@@ -107,7 +116,7 @@ def ideal_inputs(
     ai, aj = _sorted_pairs(ai[keep], aj[keep])
     # sensed obstacles within the repulsion's reach
     if obstacle_tree is not None:
-        radius = min(params.rho_m, sensing_range) * _QUERY_SLACK
+        radius = (sensing_range if everything else min(params.rho_m, sensing_range)) * _QUERY_SLACK
         m = cKDTree(q).sparse_distance_matrix(obstacle_tree, radius, output_type="ndarray")
         oi, oj = _sorted_pairs(m["i"].astype(np.int64), m["j"].astype(np.int64))
         keep = alive[oi] & geometry.within_range(q[oi], form.obstacles[oj], sensing_range)
@@ -130,7 +139,36 @@ def ideal_inputs(
         vel_owner=vel_owner,
         vel=vel,
         degree=form.degree,
+        nbr_id=ej,
+        agent_id=aj,
     )
+
+
+def agent_views(form: Formation, inputs: ControlInputs, alive: np.ndarray, tick: int) -> list[laws.AgentView | None]:
+    """Each agent's :class:`licm_swarm.agent.laws.AgentView` of ``inputs`` (None for a dead
+    agent), the rows in the batch's order - an agent process's order."""
+    n = form.n
+    cuts = [np.searchsorted(owner, np.arange(n + 1)) for owner in (inputs.nbr_owner, inputs.agent_owner, inputs.obs_owner)]
+    nbr = [(x, y, dx, dy) for (x, y), (dx, dy) in zip(inputs.nbr_q.tolist(), inputs.nbr_offset_diff.tolist())]
+    nbr_id = (inputs.nbr_id + 1).tolist()
+    agent_q = [(x, y) for x, y in inputs.agent_q.tolist()]
+    agent_id = (inputs.agent_id + 1).tolist()
+    obs_q = [(x, y) for x, y in inputs.obs_q.tolist()]
+    q = inputs.q.tolist()
+    tx, ty = inputs.target.tolist()
+    degree = form.degree.tolist()
+    views: list[laws.AgentView | None] = []
+    for i in range(n):
+        if not alive[i]:
+            views.append(None)
+            continue
+        (n0, n1), (a0, a1), (o0, o1) = ((int(c[i]), int(c[i + 1])) for c in cuts)
+        ox, oy = form.offsets[i].tolist()
+        views.append(laws.AgentView(
+            i + 1, tick, (q[i][0], q[i][1]), bool(inputs.is_leader[i]), (tx, ty), nbr[n0:n1], nbr_id[n0:n1], [tick] * (n1 - n0),
+            obs_q[o0:o1], agent_q[a0:a1], agent_id[a0:a1], [], degree[i], (ox, oy),
+            tuple(j + 1 for j in form.neighbours[i])))
+    return views
 
 
 @dataclass
@@ -165,24 +203,48 @@ class Engine:
         self.q = self.form.initial.copy()
         self.heading = self.form.initial_heading.copy()
         self.alive = np.ones(self.form.n, dtype=bool)
-        self.srm = SrmState.initial(self.form.n)
         self.tick = 0
         self.history = VelocityHistory(self.params.velocity_window) if self.params.feedforward else None
+        control = scenario.control
+        self.law_name = control.law
+        self.law = laws.build(control.law, control.params, self.params)
+        self.state = self.law.initial_batch_state(self.form.n)
+        self.srm_active = np.zeros(self.form.n, dtype=bool)
+
+    def _commands(self, inputs: ControlInputs) -> laws.BatchCommand:
+        """The law's commands for this tick, batched or agent by agent; :class:`laws.LawFailure`
+        when it misbehaves (raises, NaN/inf, the wrong shape)."""
+        n, name = self.form.n, self.law_name
+        if self.law.batched:
+            try:
+                out = self.law.commands(inputs, self.state)
+            except Exception as exc:  # the law's bug, reported as the agent process reports it
+                raise laws.LawFailure(1, name, self.tick, f"raised {type(exc).__name__}: {exc}") from None
+            return laws.check_batch(name, self.tick, n, out)
+        u = np.zeros((n, 2))
+        active, triggered = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        state = list(self.state)
+        for i, view in enumerate(agent_views(self.form, inputs, self.alive, self.tick)):
+            if view is None:
+                continue
+            cmd = laws.call(self.law, name, view, state[i])
+            u[i], state[i], active[i], triggered[i] = cmd.u, cmd.state, cmd.srm_active, cmd.triggered
+        return laws.BatchCommand(u, state, active, triggered)
 
     def step(self) -> TickRecord:
         lim = self.scenario.limits
         inputs = ideal_inputs(
             self.form, self.q, self.alive, self.form.leader, lim.rho_com, lim.sensing_range, self.params, self.obstacle_tree,
-            self.history, lim.dt,
+            self.history, lim.dt, everything=not self.law.batched,
         )
-        out = licm_commands(inputs, self.srm, self.params)
+        out = self._commands(inputs)
         u = np.where(self.alive[:, None], out.u, 0.0)
         self.heading = update_heading(self.heading, u)
         # recorded as applied, as the world records it: saturated to v_max by the physics (the
         # integration below saturates the command itself, as the world's does)
         applied = np.where(self.alive[:, None], geometry.saturate(u, lim.v_max), 0.0)
         record = TickRecord(self.tick, self.q, applied, self.heading, self.alive.copy(), out.srm_active, out.triggered, self.form.leader)
-        self.srm = out.srm
+        self.state, self.srm_active = out.state, out.srm_active
         self.q = physics.step(self.q, u, lim.dt, lim.v_max, self.alive)
         self.tick += 1
         return record
@@ -199,7 +261,7 @@ class Engine:
     def final_record(self) -> TickRecord:
         n = self.form.n
         return TickRecord(
-            self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm.hold > 0, np.zeros(n, dtype=bool),
+            self.tick, self.q, np.zeros((n, 2)), self.heading, self.alive.copy(), self.srm_active, np.zeros(n, dtype=bool),
             self.form.leader,
         )
 

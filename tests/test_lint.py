@@ -30,12 +30,16 @@ def package_tree(where: Path) -> Path:
     pkg.mkdir(parents=True, exist_ok=True)
     for old in pkg.iterdir():
         old.unlink()
-    mapped = {name.split(".")[1]: ROOT / path for name, path in tool["package-dir"].items() if name != "licm_swarm"}
+    mapped = {name.split(".")[1]: ROOT / path for name, path in tool["package-dir"].items() if name.startswith("licm_swarm.")}
     for entry in (ROOT / "licm_swarm").iterdir():
         if entry.name != "__pycache__" and entry.name not in mapped:
             (pkg / entry.name).symlink_to(entry)
     for name, path in mapped.items():
         (pkg / name).symlink_to(path)
+    examples = where / "examples"  # the example laws (a top-level package of their own), checked as well
+    if examples.is_symlink() or examples.exists():
+        examples.unlink()
+    examples.symlink_to(ROOT / "examples")
     return where
 
 
@@ -43,6 +47,6 @@ def test_mypy_passes_on_the_whole_package(tmp_path):
     tree = package_tree(ROOT / "build" / "mypy-tree")
     # a fresh cache each time: a cache kept across edits of the symlinked tree reported errors that were not there
     proc = _run(["mypy", "--config-file", str(ROOT / "pyproject.toml"), "--cache-dir", str(tmp_path / "mypy-cache"),
-                 "-p", "licm_swarm"], tree)
+                 "-p", "licm_swarm", "-p", "examples"], tree)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "Success" in proc.stdout and os.path.isdir(tree / "licm_swarm" / "world")

@@ -32,7 +32,6 @@ from typing import Any
 
 def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -> dict:
     from licm_swarm import engine, wire
-    from licm_swarm.agent import node as agent_node
     from licm_swarm.agent.node import AgentBrain
     from licm_swarm.scenarios import resolve
     from licm_swarm.supervisor.monitor import LinkStats, decode_telemetry
@@ -64,15 +63,16 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         return out
 
     world.sensed_obstacles = timed_sensing  # type: ignore[method-assign]
-    one_agent_command = agent_node.one_agent_command
-
-    def timed_law(*args: Any) -> Any:  # a wrapper of one_agent_command
-        t = pc()
-        out = one_agent_command(*args)
-        add("agent:   of which one_agent_command", t)
-        return out
-
     for b in brains:
+        command = b.law.command
+
+        def timed_law(view: Any, state: Any, command: Any = command) -> Any:  # a wrapper of the law's per-agent form
+            t = pc()
+            out = command(view, state)
+            add("agent:   of which one_agent_command", t)
+            return out
+
+        b.law.command = timed_law  # type: ignore[method-assign]
         inputs = b.inputs
 
         def timed_inputs(inputs: Any = inputs) -> Any:  # a wrapper of AgentBrain.inputs
@@ -87,7 +87,6 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
     writer = RunWriter(Path(tmp.name) / "run", sc, mode="hotspots")
     links = LinkStats(n)
     answered = delivered_total = 0
-    agent_node.one_agent_command = timed_law  # type: ignore[assignment]
     try:
         # tick 0: state(0) -> pose(0), the first broadcasts (untimed)
         poses = {}
@@ -161,7 +160,6 @@ def measure(n: int, ticks: int = 300, warm: int = 150, warmup_ticks: int = 50) -
         if rejects:
             raise RuntimeError(f"rejected messages: {rejects}")
     finally:
-        agent_node.one_agent_command = one_agent_command
         with contextlib.suppress(Exception):  # the figures above matter, not this file
             writer.close(True, "hotspots")
         tmp.cleanup()
