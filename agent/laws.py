@@ -16,6 +16,7 @@ form.  The built-in laws are written against this same interface: their per-agen
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 from dataclasses import dataclass
@@ -124,7 +125,8 @@ class Law:
         raise NotImplementedError
 
     def initial_batch_state(self, n: int) -> Any:
-        return [self.initial_state(i + 1) for i in range(n)]
+        """The state :meth:`commands` starts with (batched laws only)."""
+        raise NotImplementedError
 
 
 class _Builtin(Law):
@@ -133,6 +135,12 @@ class _Builtin(Law):
     ``control`` sections, so ``[control.params]`` stays empty."""
 
     batched = True
+    arithmetic: ClassVar[str] = "licm"  # which of the two control.py computes (it reads LawParams.law)
+
+    def __init__(self, params: BaseModel, gains: LawParams) -> None:
+        # by the class, not the scenario's name for it: a subclass registered under another name
+        # (or made per-agent only, as a test does) computes the same law
+        super().__init__(params, gains if gains.law == self.arithmetic else dataclasses.replace(gains, law=self.arithmetic))
 
     def initial_state(self, agent: int) -> SrmOne:
         return SrmOne()
@@ -155,6 +163,7 @@ class LicmLaw(_Builtin):
 
 
 class PaperLaw(_Builtin):
+    arithmetic = "paper"
     summary = "the paper's equations (13, 15, 16) literally: leader-follower consensus with APF and the stress response"
 
 

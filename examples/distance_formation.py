@@ -7,9 +7,11 @@ of multi-agent formation control", Automatica 53, 2015):
 
     ``u_i = -k sum_j (|q_i - q_j|^2 - d_ij^2) (q_i - q_j)``,   ``d_ij = |d_i - d_j|``
 
-the gradient of the potential ``(k / 4) sum (|q_i - q_j|^2 - d_ij^2)^2``.  The leader adds a pull
-toward the target bounded to ``leader_speed``, and (``avoid``) every agent adds the APF repulsion
-of eq. (7) from its sensed obstacles and neighbours (Khatib, 1986), weighted by ``gains.mu``.
+the gradient of the potential ``(k / 4) sum (|q_i - q_j|^2 - d_ij^2)^2``, for the followers.  The
+leader heads for the target at most at ``leader_speed`` and, unless ``leader_yields``, does not
+take the gradient term: the followers' lag would hold it back (each stretched edge pulls it as
+hard as its goal does).  With ``avoid`` every agent adds the APF repulsion of eq. (7) from its
+sensed obstacles and neighbours (Khatib, 1986), weighted by ``gains.mu``.
 
 The law needs no common frame: the shape it holds is the formation's up to rotation (and, on a
 graph that is not rigid, such as the square's or the hexagon's ring, up to flexing), so the
@@ -32,6 +34,7 @@ class Params(BaseModel):
     gain: float = Field(0.02, gt=0, le=10, description="k of the gradient law.")
     leader_speed: float = Field(0.05, gt=0, le=100, description="Bound on the leader's pull toward the target.")
     avoid: bool = Field(True, description="Add the APF repulsion of eq. (7) from sensed obstacles and other agents.")
+    leader_yields: bool = Field(False, description="The leader takes the gradient term too (it then waits for its followers).")
 
 
 def _repulsion(qx: float, qy: float, sources: list[tuple[float, float]], reach: float, k_r: float) -> tuple[float, float]:
@@ -57,9 +60,8 @@ class Law(BaseLaw):
     def command(self, view: AgentView, state: None) -> Command:
         g, p = self.gains, self.params
         qx, qy = view.q
-        ox, oy = view.offset
         ux = uy = 0.0
-        for x, y, dx, dy in view.nbr:
+        for x, y, dx, dy in view.nbr if not view.is_leader or p.leader_yields else ():  # type: ignore[attr-defined]
             # (dx, dy) = d_j - d_i: its length is the distance the formation asks for
             ex, ey = qx - x, qy - y
             err = (ex * ex + ey * ey) - (dx * dx + dy * dy)
@@ -72,5 +74,4 @@ class Law(BaseLaw):
             fx, fy = _repulsion(qx, qy, view.obstacles, g.rho_m, g.k_r)
             ax, ay = _repulsion(qx, qy, view.agents, g.rho_a, g.k_r)
             ux, uy = ux + g.mu * (fx + ax), uy + g.mu * (fy + ay)
-        del ox, oy  # a distance-based law needs no offsets of its own, only their differences
         return Command(_sat(ux, uy, g.v_max), None)

@@ -174,10 +174,10 @@ def arrived(q_leader: np.ndarray, target: np.ndarray, tolerance: float) -> bool:
 
 def leader_goal(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: int) -> np.ndarray:
     """The point the leader heads for at this tick, worked out from the truth as the leader works
-    it out from what it senses: the target (``paper`` law), or the target moved clear by ``rho_m``
-    of the obstacles and dead bodies within the leader's sensing range (``licm`` law; see
-    :func:`clear_goal`).  The world's and the supervisor's stop rule."""
-    if scenario.control.law == "paper":
+    it out from what it senses: the target (``paper`` law and plugin laws), or the target moved
+    clear by ``rho_m`` of the obstacles and dead bodies within the leader's sensing range (``licm``
+    law; see :func:`clear_goal`).  The world's and the supervisor's stop rule."""
+    if scenario.control.law != "licm":
         return form.target
     bodies = q[~alive]
     sources = np.concatenate([form.obstacles, bodies]) if len(bodies) else form.obstacles
@@ -202,7 +202,7 @@ def stop_rule(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndar
     the target itself).  Farther away the answer is False either way; the goal's cost (sensing the
     obstacles and bodies, the candidates) is then not paid on every tick of the way."""
     stop = scenario.stop
-    reach = stop.arrival_tolerance + (0.0 if scenario.control.law == "paper" else GOAL_REACH * scenario.gains.rho_m)
+    reach = stop.arrival_tolerance + (0.0 if scenario.control.law != "licm" else GOAL_REACH * scenario.gains.rho_m)
     lx, ly = q[leader].tolist()
     tx, ty = form.target.tolist()
     if norm_one(lx - tx, ly - ty) > reach * (1.0 + 1e-9) + 1e-12:

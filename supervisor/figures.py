@@ -94,7 +94,7 @@ def apf_active_batch(scenario: Scenario, form: Formation, q: np.ndarray, alive: 
 def goals(scenario: Scenario, form: Formation, q: np.ndarray, alive: np.ndarray, leader: np.ndarray) -> np.ndarray:
     """(B, 2) the leader's goal in effect at each of B ticks (:func:`licm_swarm.geometry.leader_goal`)."""
     goal = np.repeat(form.target[None, :], len(q), axis=0)
-    if scenario.control.law == "paper" or not len(q):
+    if scenario.control.law != "licm" or not len(q):  # only licm moves the goal clear of bodies
         return goal
     # the goal can only move where a source lies within 2 rho_m of the target: a static obstacle
     # (then every tick is worked out) or a body (the ticks with a dead agent)

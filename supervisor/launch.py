@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 
 from licm_swarm import launcher, seal, secure, wire
-from licm_swarm.agent.node import asked_tuning
+from licm_swarm.agent.node import LAW_FAILED_EXIT, asked_tuning
 from licm_swarm.config import Scenario
 from licm_swarm.formation import Formation
 from licm_swarm.geometry import formation_errors, norm2
@@ -63,6 +63,15 @@ def is_complete(reason: str) -> bool:
 
 class RunAborted(Exception):
     """The run cannot go on (a child died, startup timed out); the message says why."""
+
+
+class LawFailed(RunAborted):
+    """An agent process's law misbehaved (the agent exited with ``LAW_FAILED_EXIT``, its last log
+    line saying how): the run's ``error`` event names the agent and the law."""
+
+    def __init__(self, message: str, agent: int, law: str, tick: int | None) -> None:
+        super().__init__(message)
+        self.agent, self.law, self.tick = agent, law, tick
 
 
 class Interrupted(Exception):
@@ -337,6 +346,12 @@ class Supervisor:
         except ScenarioMismatch as exc:
             reason = "refused"
             _err(f"licm-swarm supervise: refused: {exc}")
+        except LawFailed as exc:
+            reason = f"aborted: {exc}"
+            _err(f"licm-swarm: error: {exc}")
+            if writer is not None:
+                writer.event("error", exc.tick if exc.tick is not None else writer.last_tick or 0, agent=exc.agent, law=exc.law,
+                             reason=str(exc))
         except RunAborted as exc:
             reason = f"aborted: {exc}"
             _err(f"licm-swarm: error: {exc}")
@@ -378,6 +393,7 @@ class Supervisor:
         final_tick, reason, status = None, "unknown", {}
         world_gone_at = None
         up_now = set(self.watch.tokens)  # the tokens up as the run starts (the callbacks keep watch.tokens)
+        last_check = time.monotonic()
         try:
             while True:
                 if world_gone_at is not None and time.monotonic() - world_gone_at > 2.0:
@@ -392,6 +408,9 @@ class Supervisor:
                         session.put(self.keys.ctl, start)  # a start lost before the world listened
                         last_start = time.monotonic()
                     continue
+                if time.monotonic() - last_check > 0.1:  # the queue may never idle while the world goes on without an agent
+                    last_check = time.monotonic()
+                    self._check_children()
                 if kind == "telemetry":
                     ticks = self.intake.telemetry_message(payload)  # one or more ticks, in order
                     if ticks and self.first_tick_s is None:
@@ -443,9 +462,27 @@ class Supervisor:
                     elif event["key"] == self.keys.alive_world and not event["up"] and world_gone_at is None:
                         world_gone_at = time.monotonic()  # its last messages may still be queued
                     self._check_children()
+            self._check_children()  # an agent whose law failed in the last ticks still ends the run aborted
+        except LawFailed as exc:
+            self._drain_telemetry(writer, links, exc.tick)
+            raise
         finally:
             progress.close()
         return reason, status
+
+    def _drain_telemetry(self, writer: RunWriter, links: LinkStats, until: int | None) -> None:
+        """After an agent's law failed: the ticks the world sent before it (still queued, or on
+        their way) are recorded too, so the run keeps every tick up to the failure."""
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and (until is None or writer.last_tick is None or writer.last_tick < until - 1):
+            try:
+                kind, payload = self.watch.inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if kind == "telemetry":
+                for tel in self.intake.telemetry_message(payload):
+                    writer.record(tel.record)
+                    links.add(tel)
 
     def _detected(self, kind: str, by: str, info: dict) -> None:
         """Log a membership change; for a crash we caused, with the detection latency."""
@@ -545,6 +582,11 @@ class Supervisor:
                 if c.agent_id is not None and code in (0, 143):
                     continue  # an agent stopped because the run is ending
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-1:] if c.log_path.exists() else []
+                if c.agent_id is not None and code == LAW_FAILED_EXIT:
+                    # the agent's last line: "licm-swarm agent I: ERROR: agent I: law 'X' failed at tick K: ..."
+                    said = tail[0].split(": ERROR: ", 1)[-1] if tail else f"agent {c.agent_id}: law {self.scenario.control.law!r} failed"
+                    tick = said.split(" failed at tick ", 1)[-1].split(":", 1)[0]
+                    raise LawFailed(said, c.agent_id, self.scenario.control.law, int(tick) if tick.isdigit() else None)
                 raise RunAborted(f"{c.name} (pid {c.pid}) exited with code {code}" + (f": {tail[0]}" if tail else ""))
 
     def _on_observer(self, sample: zenoh.Sample) -> None:

@@ -1,0 +1,57 @@
+"""Plugin laws in ``licm-swarm up``: real agent processes import the law the scenario names, and a
+law that misbehaves ends the run aborted, naming the agent and the law, with nothing lost."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.e2e.conftest import pid_alive, read_json, trajectory, wait_for
+
+MISBEHAVING = Path(__file__).resolve().parents[1] / "laws_misbehaving.py"
+
+
+def test_up_runs_an_example_law_as_sim_does(run_cli, tmp_path):
+    """examples/ is installed with the package: agent processes started in any directory import it,
+    and lockstep up equals sim for a per-agent law too."""
+    law = "examples.plain_consensus:Law"
+    args = ["--shape", "triangle", "--set", f"control.law={law}", "--set", "stop.k_max=120", "--no-plots"]
+    code, _, stderr = run_cli(["up", *args, "--quiet", "--out", str(tmp_path / "up")])
+    assert code == 1, stderr  # k_max: not arrived
+    code, _, stderr = run_cli(["sim", *args, "--out", str(tmp_path / "sim")])
+    assert code == 1, stderr
+    assert json.loads((tmp_path / "up" / "scenario.json").read_text())["control"] == {
+        **json.loads((tmp_path / "sim" / "scenario.json").read_text())["control"], "law": law, "params": {"leader_waits": True}}
+    q_up, q_sim = trajectory(tmp_path / "up"), trajectory(tmp_path / "sim")
+    assert q_up.shape == q_sim.shape == (121, 3, 2)
+    assert np.array_equal(q_up, q_sim)
+
+
+@pytest.mark.parametrize("how", ["raise", "nan"])
+def test_up_aborts_when_an_agents_law_misbehaves(start, tmp_path, how):
+    shutil.copy(MISBEHAVING, tmp_path / "laws_misbehaving.py")  # next to the run: every process imports it from there
+    out = tmp_path / "run"
+    law = "laws_misbehaving:Law"
+    proc = start(["up", "--shape", "triangle", "--set", f"control.law={law}", "--set", f'control.params.how="{how}"',
+                  "--set", "control.params.at_tick=20", "--set", "stop.k_max=400", "--out", str(out), "--quiet", "--no-plots"])
+    procs = wait_for(lambda: read_json(out / "processes.json"), timeout=30)
+    assert procs, "processes.json never appeared"
+    code, stdout, stderr = proc.wait(timeout=60)
+    assert code == 1, stderr
+    assert "Traceback" not in stderr + stdout
+    said = [line for line in stderr.splitlines() if line.startswith("licm-swarm: error: ")]
+    assert len(said) == 1 and f"agent 2: law '{law}' failed at tick 20: " in said[0]
+    pids = [procs["world"], *procs["agents"].values()]
+    assert wait_for(lambda: not any(pid_alive(p) for p in pids), timeout=5), "children outlived the run"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and m["reason"].startswith(f"aborted: agent 2: law '{law}' failed at tick 20: ")
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    error = next(e for e in events if e["kind"] == "error")
+    assert error["agent"] == 2 and error["law"] == law and error["tick"] == 20
+    ticks = np.load(out / "trajectory.npz")["tick"]
+    assert ticks[0] == 0 and ticks[-1] >= 19 and np.array_equal(ticks, np.arange(len(ticks)))  # the ticks before it, all kept
+    assert "Traceback" not in (out / "logs" / "agent-2.log").read_text()
