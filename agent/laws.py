@@ -19,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+import os
+import sys
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, ClassVar, NamedTuple
@@ -200,6 +202,11 @@ def resolve(spec: str) -> type[Law]:
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
         raise LawError(f"law {spec!r}: expected package.module:Name")
+    here = os.getcwd()
+    if here not in sys.path and "" not in sys.path:
+        # a module next to the run, as `python -m` would find it (the `licm-swarm` script alone
+        # does not look there); appended, so that it never shadows an installed module
+        sys.path.append(here)
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:  # not found, or its import failed

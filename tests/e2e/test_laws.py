@@ -55,3 +55,21 @@ def test_up_aborts_when_an_agents_law_misbehaves(start, tmp_path, how):
     ticks = np.load(out / "trajectory.npz")["tick"]
     assert ticks[0] == 0 and ticks[-1] >= 19 and np.array_equal(ticks, np.arange(len(ticks)))  # the ticks before it, all kept
     assert "Traceback" not in (out / "logs" / "agent-2.log").read_text()
+
+
+def test_up_a_law_slower_than_the_deadline_makes_a_late_agent_not_a_failure(start, tmp_path):
+    """A law slower than the lockstep deadline: the world waits clock.deadline_ms per tick, holds the
+    late agent's command and goes on; the late events name the agent, the run ends by its own rule."""
+    shutil.copy(MISBEHAVING, tmp_path / "laws_misbehaving.py")
+    out = tmp_path / "run"
+    proc = start(["up", "--shape", "triangle", "--set", "control.law=laws_misbehaving:Law", "--set", 'control.params.how="slow"',
+                  "--set", "control.params.at_tick=20", "--set", "control.params.slow_s=0.4", "--set", "clock.deadline_ms=150",
+                  "--set", "stop.k_max=26", "--out", str(out), "--quiet", "--no-plots"])
+    code, stdout, stderr = proc.wait(timeout=60)
+    assert code == 1 and "Traceback" not in stderr, stderr  # k_max: not arrived, but complete
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] and m["reason"] == "k_max" and m["world"]["late_cmds"] >= 6
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    late = [e for e in events if e["kind"] == "late"]
+    assert late and {e["agent"] for e in late} == {2} and min(e["tick"] for e in late) == 20
+    assert not [e for e in events if e["kind"] == "error"]
