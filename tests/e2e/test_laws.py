@@ -73,3 +73,26 @@ def test_up_a_law_slower_than_the_deadline_makes_a_late_agent_not_a_failure(star
     late = [e for e in events if e["kind"] == "late"]
     assert late and {e["agent"] for e in late} == {2} and min(e["tick"] for e in late) == 20
     assert not [e for e in events if e["kind"] == "error"]
+
+
+def test_sweep_and_compare_put_laws_side_by_side(run_cli, tmp_path):
+    """The issue's study, short: a grid over control.law (a plugin among the built-in laws), three
+    repeats each, then compare; the plugin's collisions show in both tables."""
+    import csv
+
+    out = tmp_path / "sweep"
+    code, stdout, stderr = run_cli(["sweep", "--engine", "sim", "--shape", "triangle", "--grid",
+                                    "control.law=licm,paper,examples.plain_consensus:Law", "--repeats", "3",
+                                    "--set", "stop.k_max=120", "--no-plots", "--out", str(out)], timeout=180)
+    assert code == 0, stderr  # every run completed (k_max)
+    assert "9 of 9 runs complete" in stdout
+    cells = list(csv.DictReader((out / "sweep_cells.csv").open()))
+    laws = {c["control.law"]: c for c in cells}
+    assert set(laws) == {"licm", "paper", "examples.plain_consensus:Law"} and all(c["runs"] == "3" for c in cells)
+    # by tick 120 the plain law's triangle has run into the obstacle at (0, 1.5); the APF laws keep clear
+    assert float(laws["examples.plain_consensus:Law"]["collisions_mean"]) > 0
+    assert float(laws["licm"]["collisions_mean"]) == 0 == float(laws["paper"]["collisions_mean"])
+    code, stdout, stderr = run_cli(["compare", str(out), "--out", str(tmp_path / "cmp")], timeout=60)
+    assert code == 0, stderr
+    rows = list(csv.DictReader((tmp_path / "cmp" / "compare.csv").open()))
+    assert len(rows) == 3 and any("examples.plain_consensus:Law" in line for line in stdout.splitlines())

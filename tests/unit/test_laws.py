@@ -151,3 +151,23 @@ def test_a_misbehaving_law_aborts_the_sim_run_naming_agent_and_law(tmp_path, how
     ticks = np.load(out / "trajectory.npz")["tick"]
     assert ticks.tolist() == [0, 1, 2, 3, 4] and m["ticks"] == 4  # every tick before the failure is kept
     assert len((out / "trajectory.csv").read_text().splitlines()) == 1 + 5 * 3
+
+
+def test_an_agent_brain_gives_its_law_what_it_received_and_reports_a_failure():
+    """AgentBrain builds the view from its rx (ids, ticks, offsets, adjacency row) and a law that
+    misbehaves goes to its failure hook (the process exits with LAW_FAILED_EXIT) with no command sent."""
+    from licm_swarm import wire
+
+    s = resolve("triangle", overrides=["control.law=tests.laws_misbehaving:Law", 'control.params.how="nan"', "control.params.at_tick=1"])
+    brain = AgentBrain(s, 2)
+    seen: list[laws.LawFailure] = []
+    brain.on_law_failure = seen.append
+    brain.on_state(wire.StateMsg(id=2, k=0, q=(-2.5, -4.0)))
+    reply = brain.on_rx(wire.RxMsg(id=2, k=0, q=(-2.5, -4.0), obs=[(0.0, 1.5)], poses=[(3, 0, 1, -6.0, -2.6), (1, 0, 1, -4.0, -1.5)]))
+    assert reply is not None  # tick 0: the law answers
+    view = brain.inputs()
+    assert (view.agent, view.tick, view.nbr_ids, view.nbr_ticks, view.agent_ids) == (2, 0, [1, 3], [0, 0], [1, 3])
+    assert view.offset == (-1.5, -1.5) and view.adjacency == (1, 3) and view.degree == 2 and view.obstacles == [(0.0, 1.5)]
+    assert view.nbr[0] == (-4.0, -1.5, 0.0, 3.0)  # (x_1, y_1, d_1 - d_2)
+    assert brain.on_rx(wire.RxMsg(id=2, k=1, q=(-2.49, -4.0), obs=[], poses=[])) is None
+    assert len(seen) == 1 and str(seen[0]) == "agent 2: law 'tests.laws_misbehaving:Law' failed at tick 1: command (nan, 0.0) is not finite"
