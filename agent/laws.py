@@ -41,9 +41,11 @@ class LawError(ValueError):
 class LawFailure(RuntimeError):
     """A law that misbehaved at run time (raised, returned NaN/inf or the wrong shape)."""
 
-    def __init__(self, agent: int, law: str, tick: int, problem: str) -> None:
+    def __init__(self, agent: int | None, law: str, tick: int, problem: str) -> None:
         self.agent, self.law, self.tick, self.problem = agent, law, tick, problem
-        super().__init__(f"agent {agent}: law {law!r} failed at tick {tick}: {problem}")
+        # agent None: a batched call that failed as a whole (no one agent to blame)
+        who = f"agent {agent}" if agent is not None else "all agents (batched)"
+        super().__init__(f"{who}: law {law!r} failed at tick {tick}: {problem}")
 
 
 class NoParams(BaseModel):
@@ -281,10 +283,10 @@ def call(law: Law, name: str, view: AgentView, state: Any) -> Command:
 def check_batch(name: str, tick: int, n: int, out: Any) -> BatchCommand:
     """A batched answer with finite (n, 2) commands, or :class:`LawFailure` naming the first agent at fault."""
     if not isinstance(out, BatchCommand):
-        raise LawFailure(1, name, tick, f"commands() returned {type(out).__name__}, not a BatchCommand")
+        raise LawFailure(None, name, tick, f"commands() returned {type(out).__name__}, not a BatchCommand")
     u = np.asarray(out.u)
     if u.shape != (n, 2):
-        raise LawFailure(1, name, tick, f"commands() returned shape {u.shape}, not ({n}, 2)")
+        raise LawFailure(None, name, tick, f"commands() returned shape {u.shape}, not ({n}, 2)")
     bad = ~np.isfinite(u).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])

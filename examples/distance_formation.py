@@ -28,7 +28,7 @@ from licm_swarm.agent.laws import AgentView, Command
 from licm_swarm.agent.laws import Law as BaseLaw
 
 
-class Params(BaseModel):
+class DistanceParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     gain: float = Field(0.02, gt=0, le=10, description="k of the gradient law.")
@@ -55,22 +55,23 @@ def _sat(x: float, y: float, bound: float) -> tuple[float, float]:
 
 class Law(BaseLaw):
     summary = "distance-based gradient formation law (Krick, Broucke & Francis 2009) with a bounded leader pull and APF repulsion"
-    Params = Params
+    Params = DistanceParams
+    params: DistanceParams  # the validated [control.params] (typed for the checker)
 
     def command(self, view: AgentView, state: None) -> Command:
         g, p = self.gains, self.params
         qx, qy = view.q
         ux = uy = 0.0
-        for x, y, dx, dy in view.nbr if not view.is_leader or p.leader_yields else ():  # type: ignore[attr-defined]
+        for x, y, dx, dy in view.nbr if not view.is_leader or p.leader_yields else ():
             # (dx, dy) = d_j - d_i: its length is the distance the formation asks for
             ex, ey = qx - x, qy - y
             err = (ex * ex + ey * ey) - (dx * dx + dy * dy)
-            ux -= p.gain * err * ex  # type: ignore[attr-defined]
-            uy -= p.gain * err * ey  # type: ignore[attr-defined]
+            ux -= p.gain * err * ex
+            uy -= p.gain * err * ey
         if view.is_leader:
-            px, py = _sat(g.gamma * (view.target[0] - qx), g.gamma * (view.target[1] - qy), p.leader_speed)  # type: ignore[attr-defined]
+            px, py = _sat(g.gamma * (view.target[0] - qx), g.gamma * (view.target[1] - qy), p.leader_speed)
             ux, uy = ux + px, uy + py
-        if p.avoid:  # type: ignore[attr-defined]
+        if p.avoid:
             fx, fy = _repulsion(qx, qy, view.obstacles, g.rho_m, g.k_r)
             ax, ay = _repulsion(qx, qy, view.agents, g.rho_a, g.k_r)
             ux, uy = ux + g.mu * (fx + ax), uy + g.mu * (fy + ay)

@@ -21,7 +21,7 @@ from licm_swarm.agent.laws import AgentView, Command
 from licm_swarm.agent.laws import Law as BaseLaw
 
 
-class Params(BaseModel):
+class ConsensusParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     leader_waits: bool = Field(True, description="The leader adds kappa c_N (eq. 13); false: it heads for the target alone.")
@@ -29,7 +29,8 @@ class Params(BaseModel):
 
 class Law(BaseLaw):
     summary = "plain leader-follower consensus (eq. 12, 13, 16) without APF or SRM: the baseline that runs into obstacles"
-    Params = Params
+    Params = ConsensusParams
+    params: ConsensusParams  # the validated [control.params] (typed for the checker)
 
     def command(self, view: AgentView, state: None) -> Command:
         g = self.gains
@@ -38,7 +39,7 @@ class Law(BaseLaw):
             cx += (x - view.q[0]) - dx
             cy += (y - view.q[1]) - dy
         if view.is_leader:
-            k = g.kappa if self.params.leader_waits else 0.0  # type: ignore[attr-defined]
+            k = g.kappa if self.params.leader_waits else 0.0
             ux = g.gamma * (view.target[0] - view.q[0]) + k * cx
             uy = g.gamma * (view.target[1] - view.q[1]) + k * cy
         else:

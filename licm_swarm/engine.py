@@ -220,7 +220,7 @@ class Engine:
             try:
                 out = self.law.commands(inputs, self.state)
             except Exception as exc:  # the law's bug, reported as the agent process reports it
-                raise laws.LawFailure(1, name, self.tick, f"raised {type(exc).__name__}: {exc}") from None
+                raise laws.LawFailure(None, name, self.tick, f"raised {type(exc).__name__}: {exc}") from None
             return laws.check_batch(name, self.tick, n, out)
         u = np.zeros((n, 2))
         active, triggered = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)

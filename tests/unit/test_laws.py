@@ -171,3 +171,19 @@ def test_an_agent_brain_gives_its_law_what_it_received_and_reports_a_failure():
     assert view.nbr[0] == (-4.0, -1.5, 0.0, 3.0)  # (x_1, y_1, d_1 - d_2)
     assert brain.on_rx(wire.RxMsg(id=2, k=1, q=(-2.49, -4.0), obs=[], poses=[])) is None
     assert len(seen) == 1 and str(seen[0]) == "agent 2: law 'tests.laws_misbehaving:Law' failed at tick 1: command (nan, 0.0) is not finite"
+
+
+class BatchedBroken(laws.LicmLaw):
+    """A batched law whose batch comes back one row short from tick 3 on."""
+
+    def commands(self, inputs, state):
+        out = super().commands(inputs, state)
+        return out if int(state.age.max()) < 2 else laws.BatchCommand(out.u[:-1], out.state, out.srm_active, out.triggered)
+
+
+def test_a_batched_law_that_fails_as_a_whole_aborts_the_sim_run(tmp_path):
+    code, m, events = _sim(tmp_path, f"{__name__}:BatchedBroken", "stop.k_max=50")
+    error = next(e for e in events if e["kind"] == "error")
+    assert code == 1 and not m["complete"] and error["agent"] is None and error["tick"] == 3
+    assert m["reason"] == f"aborted: all agents (batched): law '{__name__}:BatchedBroken' failed at tick 3: " \
+                          "commands() returned shape (2, 2), not (3, 2)"
