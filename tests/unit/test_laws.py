@@ -76,6 +76,11 @@ def test_the_cli_lists_laws_and_refuses_a_bad_one(tmp_path):
                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "unknown law 'nosuch'" in bad.stderr
     assert not (tmp_path / "r").exists()  # refused before anything started
+    for args in (["up", "--shape", "triangle", "--set", "control.law=examples.plain_consensus:Law", "--set", "control.params.x=1"],
+                 ["sweep", "--engine", "sim", "--shape", "triangle", "--grid", "control.law=licm,nosuch"]):
+        bad = subprocess.run([*cli, *args, "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr, bad.stderr
+        assert not (tmp_path / "r").exists()
 
 
 def test_the_builtin_wrapper_is_one_agent_command_itself():
