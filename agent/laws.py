@@ -253,6 +253,13 @@ def build(spec: str, params: dict[str, Any], gains: LawParams) -> Law:
 
 def checked(law: str, agent: int, tick: int, out: Any) -> Command:
     """A law's per-agent answer as a :class:`Command` with a finite 2-vector, or :class:`LawFailure`."""
+    if type(out) is Command:  # the usual answer, checked in a few operations (every agent, every tick)
+        u = out.u
+        if type(u) is tuple and len(u) == 2:
+            ux, uy = u
+            # x - x is 0.0 for every finite float, NaN for NaN and infinity
+            if type(ux) is float and type(uy) is float and ux - ux == 0.0 and uy - uy == 0.0:
+                return out
     if isinstance(out, Command):
         cmd = out
     elif isinstance(out, tuple) and len(out) == 2:
