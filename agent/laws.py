@@ -245,10 +245,27 @@ def available() -> list[tuple[str, str]]:
     return rows
 
 
-def build(spec: str, params: dict[str, Any], gains: LawParams) -> Law:
-    """An instance of the law ``spec`` with its (already validated) parameters."""
+def build(spec: str, params: dict[str, Any], gains: LawParams, agent: int | None = None) -> Law:
+    """An instance of the law ``spec`` with its (already validated) parameters; a constructor that
+    raises is a :class:`LawFailure` at tick 0 (of ``agent``, or of the engine's one instance)."""
     cls = resolve(spec)
-    return cls(cls.Params.model_validate(params), gains)
+    try:
+        return cls(cls.Params.model_validate(params), gains)
+    except Exception as exc:  # the author's constructor: reported as any other failure of the law
+        raise LawFailure(agent, spec, 0, f"could not be built: {type(exc).__name__}: {exc}") from None
+
+
+def first_state(law: Law, name: str, agents: list[int], batched: bool) -> Any:
+    """The state the law starts with: ``initial_batch_state(n)`` (``batched``) or the list of each
+    agent's ``initial_state``, or for one agent process (one id, not batched) that agent's own."""
+    try:
+        if batched:
+            return law.initial_batch_state(len(agents))
+        states = [law.initial_state(a) for a in agents]
+    except Exception as exc:
+        raise LawFailure(agents[0] if len(agents) == 1 else None, name, 0,
+                         f"initial state: raised {type(exc).__name__}: {exc}") from None
+    return states
 
 
 def checked(law: str, agent: int, tick: int, out: Any) -> Command:

@@ -87,8 +87,8 @@ class AgentBrain:
         self.window = self.params.velocity_window if self.params.feedforward else 0
         control = scenario.control
         self.law_name = control.law
-        self.law = laws.build(control.law, control.params, self.params)
-        self.state = self.law.initial_state(agent_id)
+        self.law = laws.build(control.law, control.params, self.params, agent_id)
+        self.state = laws.first_state(self.law, self.law_name, [agent_id], False)[0]
         self.on_law_failure: Callable[[laws.LawFailure], None] = _exit_on_law_failure
         self.offset = (float(form.offsets[self.i][0]), float(form.offsets[self.i][1]))
         self.tick = -1
@@ -450,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.secure:  # a child of `up --secure`: the run's credentials directory, this role's part of it
             ep = secure.role_endpoints(ep, args.secure, f"agent-{args.id}", args.run_id, scenario.n)
         node = AgentNode(scenario, args.id, args.run_id, ep, args.rejoin)
+    except laws.LawFailure as failure:  # the law's constructor or first state raised: the supervisor names the law
+        log.error("%s", failure)
+        return LAW_FAILED_EXIT
     except (ConfigError, ValueError, secure.SecureError) as exc:
         log.error("%s", exc)
         return 2

@@ -208,8 +208,7 @@ class Engine:
         control = scenario.control
         self.law_name = control.law
         self.law = laws.build(control.law, control.params, self.params)
-        n = self.form.n
-        self.state = self.law.initial_batch_state(n) if self.law.batched else [self.law.initial_state(i + 1) for i in range(n)]
+        self.state = laws.first_state(self.law, self.law_name, list(range(1, self.form.n + 1)), self.law.batched)
         self.srm_active = np.zeros(self.form.n, dtype=bool)
 
     def _commands(self, inputs: ControlInputs) -> laws.BatchCommand:

@@ -1,6 +1,7 @@
 """A law that misbehaves on purpose, at one agent from one tick on (tests of agent/laws.py's guard).
 
-``[control.params] how = "raise" | "nan" | "inf" | "shape" | "type" | "slow"``; e2e tests copy this
+``[control.params] how = "raise" | "nan" | "inf" | "shape" | "type" | "slow"`` (or ``"init"``,
+``"state"``: its constructor, or agent ``agent``'s initial state, raises); e2e tests copy this
 file next to the run, where every process of the run imports it as ``laws_misbehaving:Law``.
 """
 
@@ -18,7 +19,7 @@ from licm_swarm.agent.laws import Law as BaseLaw
 class Params(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    how: Literal["raise", "nan", "inf", "shape", "type", "slow"] = "raise"
+    how: Literal["raise", "nan", "inf", "shape", "type", "slow", "init", "state"] = "raise"
     agent: int = 2
     at_tick: int = 5
     slow_s: float = 1.0
@@ -27,6 +28,17 @@ class Params(BaseModel):
 class Law(BaseLaw):
     summary = "misbehaves on purpose (tests)"
     Params = Params
+
+    def __init__(self, params: Any, gains: Any) -> None:
+        super().__init__(params, gains)
+        if params.how == "init":
+            raise RuntimeError("no licence for the solver")
+
+    def initial_state(self, agent: int) -> Any:
+        p: Any = self.params
+        if p.how == "state" and agent == p.agent:
+            raise KeyError(agent)
+        return None
 
     def command(self, view: AgentView, state: Any) -> Any:
         p: Any = self.params

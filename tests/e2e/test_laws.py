@@ -31,6 +31,22 @@ def test_up_runs_an_example_law_as_sim_does(run_cli, tmp_path):
     assert np.array_equal(q_up, q_sim)
 
 
+def test_up_aborts_when_the_law_cannot_even_start(run_cli, tmp_path):
+    """A constructor that raises, in every agent process: the run ends aborted at tick 0, naming an
+    agent and the law, with one line and no traceback."""
+    shutil.copy(MISBEHAVING, tmp_path / "laws_misbehaving.py")
+    out = tmp_path / "run"
+    code, stdout, stderr = run_cli(["up", "--shape", "triangle", "--set", "control.law=laws_misbehaving:Law", "--set",
+                                    'control.params.how="init"', "--out", str(out), "--quiet", "--no-plots"], timeout=60)
+    assert code == 1 and "Traceback" not in stderr + stdout, stderr
+    said = [line for line in stderr.splitlines() if line.startswith("licm-swarm: error: ")]
+    assert len(said) == 1 and "law 'laws_misbehaving:Law' failed at tick 0: could not be built: RuntimeError" in said[0]
+    m = json.loads((out / "metrics.json").read_text())
+    error = next(json.loads(line) for line in (out / "events.jsonl").read_text().splitlines() if '"error"' in line)
+    assert m["complete"] is False and m["reason"].startswith("aborted: agent ") and error["agent"] in (1, 2, 3)
+    assert error["law"] == "laws_misbehaving:Law" and error["tick"] == 0
+
+
 @pytest.mark.parametrize("how", ["raise", "nan"])
 def test_up_aborts_when_an_agents_law_misbehaves(start, tmp_path, how):
     shutil.copy(MISBEHAVING, tmp_path / "laws_misbehaving.py")  # next to the run: every process imports it from there

@@ -192,3 +192,21 @@ def test_a_batched_law_that_fails_as_a_whole_aborts_the_sim_run(tmp_path):
     assert code == 1 and not m["complete"] and error["agent"] is None and error["tick"] == 3
     assert m["reason"] == f"aborted: all agents (batched): law '{__name__}:BatchedBroken' failed at tick 3: " \
                           "commands() returned shape (2, 2), not (3, 2)"
+
+
+@pytest.mark.parametrize("how, agent, says", [
+    ("init", None, "all agents (batched): law 'tests.laws_misbehaving:Law' failed at tick 0: could not be built: RuntimeError: "
+                   "no licence for the solver"),
+    ("state", None, "all agents (batched): law 'tests.laws_misbehaving:Law' failed at tick 0: initial state: raised KeyError: 2"),
+])
+def test_a_law_that_cannot_start_aborts_the_sim_run(tmp_path, how, agent, says):
+    code, m, events = _sim(tmp_path, "tests.laws_misbehaving:Law", f'control.params.how="{how}"')
+    error = next(e for e in events if e["kind"] == "error")
+    assert code == 1 and not m["complete"] and m["reason"] == f"aborted: {says}" and error["agent"] is agent
+
+
+def test_an_agent_whose_law_cannot_start_names_itself():
+    s = resolve("triangle", overrides=["control.law=tests.laws_misbehaving:Law", 'control.params.how="state"'])
+    AgentBrain(s, 1)  # agent 1's state is fine
+    with pytest.raises(laws.LawFailure, match="^agent 2: law 'tests.laws_misbehaving:Law' failed at tick 0: initial state"):
+        AgentBrain(s, 2)
