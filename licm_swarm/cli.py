@@ -114,6 +114,18 @@ def _check_faults_possible(scenario: Scenario, count: int | None = None) -> None
             fail(f"faults[{i}] ({describe(f)}): {problem}")
 
 
+@app.command()
+def laws() -> None:
+    """List the control laws available here, one line each (control.law = NAME; docs/laws.md)."""
+    from licm_swarm.agent.laws import available
+
+    rows = available()
+    width = max(len(name) for name, _ in rows)
+    for name, summary in rows:
+        typer.echo(f"{name.ljust(width)}  {summary}")
+    typer.echo("(or any package.module:Name whose class derives from licm_swarm.agent.laws.Law)")
+
+
 def _warn(scenario: Scenario) -> None:
     """Before a run: a target that can never be reached is one line and exit 2; what works against the
     run - its placement, its channel, its formation graph and gains - is warned about on stderr (the
