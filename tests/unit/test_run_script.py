@@ -3,6 +3,7 @@ first install says what it is doing.  Run with a PATH of stubs: no apt-get, no p
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -30,9 +31,17 @@ def stub_path(tmp_path: Path) -> tuple[Path, Path]:
     return bin_dir, log
 
 
+def _installed() -> bool:
+    """Whether the project's .venv is installed for this pyproject.toml (./run's own stamp)."""
+    stamp = hashlib.sha1((ROOT / "pyproject.toml").read_bytes()).hexdigest()[:12]
+    return (ROOT / ".venv" / f".installed-{stamp}").exists()
+
+
 def _run(bin_dir: Path, *args: str) -> subprocess.CompletedProcess:
     if os.geteuid() != 0:
         pytest.skip("./run installs system tools only as root")
+    if not _installed():  # ./run would reinstall it, and with a PATH of stubs it would remove the project's .venv
+        pytest.skip("the project's .venv is not installed for this pyproject.toml: run ./run once first")
     return subprocess.run([str(ROOT / "run"), *args], env={"PATH": str(bin_dir), "HOME": os.environ.get("HOME", "/root")},
                           capture_output=True, text=True, timeout=120)
 
