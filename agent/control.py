@@ -138,7 +138,7 @@ class LawParams:
     def consensus_gain(self, leader: bool, degree: int) -> float:
         """The consensus gain of an agent with ``degree`` formation neighbours: ``kappa`` (leader) or
         ``epsilon``, capped at ``step_bound / (degree dt)`` when a bound is set, so that every row of
-        the consensus step ``x+ = (I - dt K L) x`` has ``dt k_i d_i <= step_bound < 2`` (docs/law.md)."""
+        the consensus step ``x+ = (I - dt K L) x`` has ``dt k_i d_i <= step_bound < 2`` (docs/graphs.md)."""
         gain = self.kappa if leader else self.epsilon
         if self.step_bound > 0 and degree > 0:
             return min(gain, self.step_bound / (degree * self.dt))

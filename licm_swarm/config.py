@@ -153,7 +153,7 @@ class EnvironmentConfig(_Section):
 # A scenario that does not set them gets its law's values (see Scenario._law_defaults).
 LAW_GAINS: dict[str, dict[str, float]] = {"licm": {"epsilon": 0.4, "kappa": 0.4}, "paper": {"epsilon": 0.2, "kappa": 0.05}}
 # The bound on gain x degree x dt that keeps each law's consensus step inside the unit circle on any
-# graph (docs/law.md, "Gains and the graph"); 0 leaves the gains as they are.  It applies to the
+# graph (docs/graphs.md, "The stability condition"); 0 leaves the gains as they are.  It applies to the
 # gains a law picks for itself: a scenario that sets epsilon or kappa gets exactly those gains
 # (and a warning when they leave the unit circle), unless it sets step_bound too.
 LAW_STEP_BOUND: dict[str, float] = {"licm": 0.8, "paper": 0.0}

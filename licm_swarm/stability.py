@@ -7,7 +7,7 @@ every eigenvalue of ``dt K L`` lies inside the circle of radius 1 around 1; by G
 each eigenvalue lies in a disc centred on ``1 - dt k_i d_i`` with radius ``dt k_i d_i``, so
 ``dt k_i d_i < 1`` for every agent is enough (``< 1/2`` keeps every mode from overshooting).  The
 ``licm`` law caps each agent's gain at ``step_bound / (d_i dt)`` (``gains.step_bound``, default 0.8),
-which meets that bound on any graph; docs/law.md derives it and measures it.
+which meets that bound on any graph; docs/graphs.md derives it and measures it.
 
 The whole linear loop - consensus, the leader's pull near its goal and the ``licm`` law's
 velocity feed-forward (each follower adds ``alpha`` times its neighbours' mean velocity, estimated
