@@ -391,9 +391,10 @@ def consensus_gains(inputs: ControlInputs, params: LawParams) -> tuple[np.ndarra
     n = len(inputs.q)
     if inputs.degree is None or params.step_bound <= 0:
         return np.full(n, params.epsilon), np.full(n, params.kappa)
-    degree = inputs.degree.tolist()
-    return (np.array([params.consensus_gain(False, d) for d in degree], dtype=float),
-            np.array([params.consensus_gain(True, d) for d in degree], dtype=float))
+    # consensus_gain's arithmetic for the whole batch at once (the same IEEE operations, the same bits)
+    degree = inputs.degree
+    cap = np.where(degree > 0, params.step_bound / (np.maximum(degree, 1) * params.dt), np.inf)
+    return np.minimum(params.epsilon, cap), np.minimum(params.kappa, cap)
 
 
 @dataclass(frozen=True)

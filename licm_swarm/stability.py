@@ -64,15 +64,11 @@ class GraphReport:
 
 
 def adjacency(scenario: Scenario) -> np.ndarray:
-    """(N, N) 0/1: ``a_ij = 1`` when agent i's consensus term uses agent j (the adjacency as given,
-    or both directions of every edge)."""
-    a = scenario.agents
-    out = np.zeros((a.n, a.n))
-    if a.adjacency is not None:
-        out[:] = np.array(a.adjacency, dtype=float)
-    else:
-        for i, j in a.edge_list():
-            out[i, j] = out[j, i] = 1.0
+    """(N, N) 0/1: ``a_ij = 1`` when agent i's consensus term uses agent j - the formation's own
+    directed edges (:class:`Formation`: the adjacency as given, or both directions of every edge)."""
+    form = Formation.from_scenario(scenario)
+    out = np.zeros((form.n, form.n))
+    out[form.edge_i, form.edge_j] = 1.0
     return out
 
 

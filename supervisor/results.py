@@ -29,7 +29,7 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from licm_swarm.formation import Formation
 from licm_swarm.geometry import BatchContacts, batch_contacts
 from licm_swarm.supervisor.figures import TickFigures, oscillation, tick_figures, transit
 from licm_swarm.supervisor.spill import SPILL_DIR, Spill
+
+if TYPE_CHECKING:  # the annotation only: the module is imported where the warnings are made
+    from licm_swarm.stability import GraphReport
 
 CSV_COLUMNS = ["tick", "agent", "x", "y", "ux", "uy", "heading", "alive", "srm_active", "leader"]
 
@@ -249,12 +252,13 @@ def csv_rows(batch: TickBatch, template: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def scenario_warnings(scenario: Scenario) -> list[str]:
-    """What in the scenario keeps it from working, one line each: its channel (:mod:`licm_swarm.feasibility`),
-    its formation graph and gains (:mod:`licm_swarm.stability`)."""
+def scenario_warnings(scenario: Scenario, graph: GraphReport | None = None) -> list[str]:
+    """What in the scenario keeps it from working, one line each: its placement and channel
+    (:mod:`licm_swarm.feasibility`), its formation graph and gains (:mod:`licm_swarm.stability`; ``graph``:
+    its report, when already made)."""
     from licm_swarm import feasibility, stability
 
-    return feasibility.placement_warnings(scenario) + feasibility.warnings(scenario) + stability.warnings(scenario)
+    return [*feasibility.placement_warnings(scenario), *feasibility.warnings(scenario), *stability.warnings(scenario, graph)]
 
 
 class RunWriter:
@@ -303,11 +307,10 @@ class RunWriter:
         self.arrival_tick: int | None = None
         self._goal = self.form.target.copy()  # the leader's goal in effect at the last written tick
         self.closed = False
-        from licm_swarm import feasibility, stability
+        from licm_swarm import stability
 
         self._graph = stability.report(scenario)
-        self._warnings = [*feasibility.placement_warnings(scenario), *feasibility.warnings(scenario),
-                          *stability.warnings(scenario, self._graph)]
+        self._warnings = scenario_warnings(scenario, self._graph)
 
     @property
     def last_tick(self) -> int | None:
