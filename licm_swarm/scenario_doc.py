@@ -38,7 +38,9 @@ are 1-based. `licm-swarm validate FILE` (or `validate --shape NAME --agents N --
 resolved scenario as JSON, every default filled in, and warns on stderr about what works against
 the run (licm_swarm/feasibility.py: a delay or loss that makes neighbours stale, an agent that
 starts in contact with or within `gains.rho_m` of an obstacle, a target within `gains.rho_m` of an
-obstacle); a target inside an obstacle's body is refused.
+obstacle; and licm_swarm/stability.py: an agent with no neighbours or no chain of neighbours to the
+leader, a place at the target within `gains.rho_m` of an obstacle, gains that put the consensus step
+outside the unit circle, docs/graphs.md); a target inside an obstacle's body is refused.
 
 A range `(a, b]` means a < value <= b; a key without a default is required.
 """
